@@ -1,0 +1,146 @@
+"""The service's settings: one table of (name, default, help), read from ``ROBOEARTH_*``.
+
+Every setting is listed in :data:`SETTINGS`; a test fails when one is not documented
+in README.md. Values come from, in order: the defaults, the environment
+(``ROBOEARTH_<NAME>`` in upper case), then explicit overrides (a test's, or the
+command line's).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from kb.errors import BadInput
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One configurable value of the service."""
+
+    name: str
+    default: Any
+    help: str
+    parse: Callable[[str], Any]
+
+    @property
+    def env_var(self) -> str:
+        return "ROBOEARTH_" + self.name.upper()
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0 or value != value or value == float("inf"):
+        raise ValueError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise ValueError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise ValueError(f"expected a probability strictly between 0 and 1, got {text!r}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0 or value == float("inf"):
+        raise ValueError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _base_iri(text: str) -> str:
+    if not text.startswith(("http://", "https://")) or not text.endswith("/"):
+        raise ValueError(f"expected an http(s) IRI ending in '/', got {text!r}")
+    return text
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("data", "./roboearth-data",
+            "Directory of the on-disk store and its blobs.", str),
+    Setting("base_iri", "http://localhost:5000/kb/",
+            "Base under which environment, robot and map IRIs are minted; ends in '/'.", _base_iri),
+    Setting("query_time_limit", 10.0,
+            "Seconds a public SPARQL query may run before it is stopped.", _positive_float),
+    Setting("query_row_limit", 10000,
+            "Most result rows (or triples) a public SPARQL query may return.", _positive_int),
+    Setting("max_upload_bytes", 64 * 1024 * 1024,
+            "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
+    Setting("occupancy_threshold", 0.5,
+            "Occupancy probability at or above which an OctoMap leaf is occupied "
+            "(octomap's isNodeOccupied uses 0.5).", _probability),
+    Setting("ground_clearance", 0.05,
+            "Metres above the floor where a navigation map's height band starts, "
+            "so that the floor itself is not an obstacle.", _non_negative_float),
+)
+
+_BY_NAME = {setting.name: setting for setting in SETTINGS}
+
+
+class Settings(Mapping[str, Any]):
+    """An immutable set of setting values, readable as ``settings.name`` or ``settings["name"]``."""
+
+    def __init__(self, values: Mapping[str, Any]) -> None:
+        unknown = set(values) - set(_BY_NAME)
+        if unknown:
+            raise BadInput(f"unknown setting(s): {', '.join(sorted(unknown))}", code="unknown_setting")
+        self._values = {setting.name: setting.default for setting in SETTINGS}
+        self._values.update(values)
+
+    @classmethod
+    def load(cls, overrides: Mapping[str, Any] | None = None,
+             environ: Mapping[str, str] | None = None) -> Settings:
+        """Defaults, then ``ROBOEARTH_*`` variables from ``environ`` (``os.environ``), then ``overrides``.
+
+        Raises
+        ------
+        BadInput
+            A variable or override does not parse (the message names it and its value).
+        """
+        environ = os.environ if environ is None else environ
+        values: dict[str, Any] = {}
+        for setting in SETTINGS:
+            if setting.env_var in environ:
+                values[setting.name] = _parse(setting, environ[setting.env_var], setting.env_var)
+        for name, value in (overrides or {}).items():
+            if name not in _BY_NAME:
+                raise BadInput(f"unknown setting {name!r}", code="unknown_setting")
+            values[name] = _parse(_BY_NAME[name], value, name) if isinstance(value, str) else value
+        return cls(values)
+
+    def replace(self, **changes: Any) -> Settings:
+        return Settings.load({**self._values, **changes}, environ={})
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.__dict__["_values"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __getitem__(self, name: str) -> Any:
+        return self._values[name]
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __repr__(self) -> str:
+        return f"Settings({self._values!r})"
+
+
+def _parse(setting: Setting, text: str, source: str) -> Any:
+    try:
+        return setting.parse(text)
+    except ValueError as error:
+        raise BadInput(f"setting {source}={text!r} is invalid: {error}", code="bad_setting") from None

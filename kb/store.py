@@ -1,0 +1,286 @@
+"""The RDF store: named graphs, named queries with bound values, a read-only entry point.
+
+All access to the triple store goes through :class:`GraphStore`, a narrow interface
+(add to a graph, replace a graph, drop a graph, query, update) so that a SPARQL 1.1
+Protocol endpoint could back the same knowledge base later. :class:`OxigraphStore`
+implements it over pyoxigraph; no code outside this module touches pyoxigraph terms.
+
+Terms crossing the interface are rdflib's (:class:`~rdflib.URIRef`,
+:class:`~rdflib.BNode`, :class:`~rdflib.Literal`): plain values that every part of
+``kb/`` already knows, whatever store is behind.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, Union
+
+import pyoxigraph as ox
+from rdflib import BNode, Literal, URIRef
+
+from kb.errors import BadInput, QueryTimeout, RoboEarthError
+
+Term = Union[URIRef, BNode, Literal]
+Triple = tuple[Term, Term, Term]
+Binding = Union[Term, str, int, float, bool]
+
+_XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
+
+
+@dataclass
+class Rows:
+    """The answer to a SELECT: the projected variables and one dict per solution.
+
+    A variable left unbound in a solution is absent from its dict.
+    """
+
+    variables: list[str]
+    rows: list[dict[str, Term]] = field(default_factory=list)
+
+    def __iter__(self):
+        return iter(self.rows)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+QueryResult = Union[Rows, bool, list[Triple]]
+
+
+class GraphStore(Protocol):
+    """What the knowledge base needs of a triple store. Every write is one transaction."""
+
+    def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        """Add triples to the named graph ``graph`` (created if absent)."""
+
+    def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        """Make ``graph`` hold exactly ``triples``; readers see the old or the new graph."""
+
+    def drop_graph(self, graph: str) -> None:
+        """Remove ``graph`` and its triples; no error if it does not exist."""
+
+    def query(self, text: str, bindings: Mapping[str, Binding] | None = None, *,
+              union_default_graph: bool = True,
+              default_graphs: Sequence[str] | None = None,
+              named_graphs: Sequence[str] | None = None) -> QueryResult:
+        """Run a SPARQL query with ``bindings`` substituted for its variables."""
+
+    def update(self, text: str) -> None:
+        """Run a SPARQL Update as one transaction."""
+
+    def graph_names(self) -> list[str]:
+        """The IRIs of all named graphs."""
+
+    def close(self) -> None:
+        """Release the store; it must not be used afterwards."""
+
+
+_UPDATE_KEYWORDS = re.compile(
+    r"^\s*(INSERT|DELETE|LOAD|CLEAR|CREATE|DROP|COPY|MOVE|ADD|WITH)\b", re.IGNORECASE)
+_PROLOGUE = re.compile(r"^\s*(#[^\n]*\n|PREFIX\s+[^\s:]*:\s*<[^>]*>|BASE\s*<[^>]*>)", re.IGNORECASE)
+
+
+def looks_like_update(text: str) -> bool:
+    """True if ``text`` is a SPARQL Update rather than a query.
+
+    Only used to give a clear refusal: the read-only entry point never hands text to
+    an update method, so a text this misses still cannot change anything.
+    """
+    rest = text
+    while True:
+        match = _PROLOGUE.match(rest)
+        if not match:
+            break
+        rest = rest[match.end():]
+    return bool(_UPDATE_KEYWORDS.match(rest))
+
+
+class OxigraphStore:
+    """:class:`GraphStore` over a pyoxigraph ``Store``, on disk or in memory.
+
+    Parameters
+    ----------
+    path:
+        Directory of the on-disk store (created if needed), or ``None`` for a store
+        in memory. pyoxigraph's on-disk store admits one writing process.
+    """
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.path = None if path is None else Path(path)
+        if self.path is None:
+            self._store = ox.Store()
+        else:
+            self.path.mkdir(parents=True, exist_ok=True)
+            try:
+                self._store = ox.Store(str(self.path))
+            except OSError as error:
+                raise RoboEarthError(f"cannot open the store in {self.path}: {error}",
+                                     code="store_unavailable") from None
+
+    # -- writes ---------------------------------------------------------------------
+
+    def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        target = _named_node(graph)
+        quads = [ox.Quad(*_triple_to_ox(triple), target) for triple in triples]
+        self._store.extend(quads)
+
+    def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        target = _named_node(graph)
+        # Everything is converted and serialised before the store is touched, so a
+        # failure while reading ``triples`` changes nothing. The drop and the insert
+        # then run as one SPARQL Update, which Oxigraph applies in one transaction.
+        data = ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
+                            format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
+        self._store.update(f"DROP SILENT GRAPH {target} ; INSERT DATA {{ GRAPH {target} {{\n{data}\n}} }}")
+
+    def drop_graph(self, graph: str) -> None:
+        target = _named_node(graph)
+        self._store.update(f"DROP SILENT GRAPH {target}")
+
+    def update(self, text: str) -> None:
+        try:
+            self._store.update(text)
+        except SyntaxError as error:
+            raise BadInput(f"SPARQL Update syntax error: {error}", code="sparql_syntax") from None
+
+    # -- reads ----------------------------------------------------------------------
+
+    def query(self, text: str, bindings: Mapping[str, Binding] | None = None, *,
+              union_default_graph: bool = True,
+              default_graphs: Sequence[str] | None = None,
+              named_graphs: Sequence[str] | None = None) -> QueryResult:
+        result = self._execute(text, bindings, union_default_graph, default_graphs, named_graphs)
+        return _collect(result, limit=None, deadline=None)
+
+    def query_limited(self, text: str, *, row_limit: int, time_limit: float,
+                      union_default_graph: bool = True,
+                      default_graphs: Sequence[str] | None = None,
+                      named_graphs: Sequence[str] | None = None) -> QueryResult:
+        """Run a public, read-only query: no update, at most ``row_limit`` rows.
+
+        Raises
+        ------
+        BadInput
+            ``text`` is an update (``code="update_refused"``), does not parse
+            (``code="sparql_syntax"``, with the parser's message), or its answer
+            has more than ``row_limit`` rows or triples (``code="too_many_rows"``).
+        QueryTimeout
+            The answer was not complete after ``time_limit`` seconds. The check runs
+            between rows; a worker that can be ended is the endpoint's job.
+        """
+        if looks_like_update(text):
+            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
+                           code="update_refused")
+        deadline = time.monotonic() + time_limit
+        result = self._execute(text, None, union_default_graph, default_graphs, named_graphs)
+        return _collect(result, limit=row_limit, deadline=deadline)
+
+    def graph_names(self) -> list[str]:
+        return [node.value for node in self._store.named_graphs() if isinstance(node, ox.NamedNode)]
+
+    def close(self) -> None:
+        if self.path is not None:
+            self._store.flush()
+        del self._store
+
+    def _execute(self, text, bindings, union_default_graph, default_graphs, named_graphs):
+        options: dict = {}
+        if default_graphs is not None:
+            options["default_graph"] = [_named_node(g) for g in default_graphs]
+        else:
+            options["use_default_graph_as_union"] = union_default_graph
+        if named_graphs is not None:
+            options["named_graphs"] = [_named_node(g) for g in named_graphs]
+        if bindings:
+            options["substitutions"] = {ox.Variable(name): _binding_to_ox(value)
+                                        for name, value in bindings.items()}
+        try:
+            return self._store.query(text, **options)
+        except SyntaxError as error:
+            raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
+
+
+def _collect(result, *, limit: int | None, deadline: float | None) -> QueryResult:
+    if isinstance(result, ox.QueryBoolean):
+        return bool(result)
+    if isinstance(result, ox.QuerySolutions):
+        variables = [variable.value for variable in result.variables]
+        rows = Rows(variables)
+        for solution in result:
+            _check(len(rows.rows), limit, deadline)
+            rows.rows.append({name: _term_from_ox(solution[name])
+                              for name in variables if solution[name] is not None})
+        return rows
+    triples: list[Triple] = []
+    for triple in result:
+        _check(len(triples), limit, deadline)
+        triples.append((_term_from_ox(triple.subject), _term_from_ox(triple.predicate),
+                        _term_from_ox(triple.object)))
+    return triples
+
+
+def _check(count: int, limit: int | None, deadline: float | None) -> None:
+    if limit is not None and count >= limit:
+        raise BadInput(f"the answer has more than {limit} rows; add a LIMIT to the query",
+                       code="too_many_rows")
+    if deadline is not None and time.monotonic() > deadline:
+        raise QueryTimeout("the query ran past the time limit and was stopped")
+
+
+# -- term conversion (the only place that knows both term families) ---------------------
+
+def _named_node(iri: str) -> ox.NamedNode:
+    try:
+        return ox.NamedNode(str(iri))
+    except ValueError as error:
+        raise BadInput(f"not a valid IRI: {iri!r} ({error})", code="bad_iri") from None
+
+
+def _binding_to_ox(value: Binding):
+    if isinstance(value, (URIRef, BNode, Literal)):
+        return _term_to_ox(value)
+    if isinstance(value, (bool, int, float, str)):
+        return ox.Literal(value)
+    raise TypeError(f"cannot bind a {type(value).__name__} in a query")
+
+
+def _term_to_ox(term: Term):
+    if isinstance(term, URIRef):
+        return _named_node(term)
+    if isinstance(term, BNode):
+        return ox.BlankNode(_blank_id(str(term)))
+    if isinstance(term, Literal):
+        if term.language:
+            return ox.Literal(str(term), language=term.language)
+        if term.datatype is not None:
+            return ox.Literal(str(term), datatype=_named_node(term.datatype))
+        return ox.Literal(str(term))
+    raise TypeError(f"not an RDF term: {term!r}")
+
+
+def _blank_id(label: str) -> str:
+    # pyoxigraph wants blank node ids of letters, digits, '_' and '-' only.
+    return re.sub(r"[^A-Za-z0-9_-]", "_", label) or "b"
+
+
+def _triple_to_ox(triple: Triple):
+    subject, predicate, obj = triple
+    return _term_to_ox(subject), _term_to_ox(predicate), _term_to_ox(obj)
+
+
+def _term_from_ox(term) -> Term:
+    if isinstance(term, ox.NamedNode):
+        return URIRef(term.value)
+    if isinstance(term, ox.BlankNode):
+        return BNode(term.value)
+    if isinstance(term, ox.Literal):
+        if term.language:
+            return Literal(term.value, lang=term.language)
+        if term.datatype.value == _XSD_STRING:
+            return Literal(term.value)
+        return Literal(term.value, datatype=URIRef(term.datatype.value))
+    raise TypeError(f"unsupported term from the store: {term!r}")

@@ -1,0 +1,61 @@
+"""The Flask application factory."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from flask import Flask, current_app, jsonify
+
+import kb
+from kb.knowledge import KnowledgeBase
+from kb.settings import Settings
+from server.errors import register_error_handlers
+
+_EXTENSION = "roboearth"
+
+
+def init_knowledge_base(app: Flask, knowledge_base: KnowledgeBase) -> None:
+    """Attach ``knowledge_base`` to ``app``; views reach it with :func:`current_kb`."""
+    app.extensions[_EXTENSION] = knowledge_base
+
+
+def current_kb() -> KnowledgeBase:
+    """The knowledge base of the application handling the current request."""
+    return current_app.extensions[_EXTENSION]
+
+
+def create_app(config: Mapping[str, Any] | None = None) -> Flask:
+    """Build the application: defaults, then ``ROBOEARTH_*`` variables, then ``config``.
+
+    ``config`` may hold setting names (see :mod:`kb.settings`), Flask's own keys
+    (upper case), and ``KNOWLEDGE_BASE``: a ready :class:`KnowledgeBase` to serve
+    (tests pass an in-memory one).
+    """
+    config = dict(config or {})
+    ready = config.pop("KNOWLEDGE_BASE", None)
+    flask_keys = {key: value for key, value in config.items() if key.isupper()}
+    setting_values = {key: value for key, value in config.items() if not key.isupper()}
+
+    app = Flask(__name__)
+    app.config.update(flask_keys)
+    knowledge_base = ready if ready is not None else KnowledgeBase(Settings.load(setting_values))
+    # Werkzeug refuses bodies over this before a view reads them (answered as 413).
+    app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
+    init_knowledge_base(app, knowledge_base)
+
+    from server.api import api
+    from server.sparql import sparql
+    from server.ui import ui
+
+    app.register_blueprint(api)
+    app.register_blueprint(sparql)
+    app.register_blueprint(ui)
+    register_error_handlers(app)
+
+    @app.get("/healthz")
+    def healthz():
+        graphs = len(current_kb().store.graph_names())
+        return jsonify({"status": "ok", "version": kb.__version__, "graphs": graphs})
+
+    return app

@@ -1,0 +1,162 @@
+"""The RDF store: persistence, atomic replacement, injection-proof bindings, read-only queries."""
+
+from __future__ import annotations
+
+import pytest
+from rdflib import BNode, Literal, URIRef
+from rdflib.namespace import RDFS, XSD
+
+from kb.errors import BadInput
+from kb.store import OxigraphStore, Rows, looks_like_update
+
+G = "http://example.org/graphs/one"
+S = URIRef("http://example.org/thing")
+
+
+def labels(store, graph=G):
+    rows = store.query("SELECT ?g ?label WHERE { GRAPH ?g { ?s ?p ?label } }", {"g": URIRef(graph)})
+    return sorted(str(row["label"]) for row in rows)
+
+
+def test_on_disk_store_keeps_its_graphs_when_reopened(tmp_path):
+    store = OxigraphStore(tmp_path / "store")
+    store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
+    store.close()
+    reopened = OxigraphStore(tmp_path / "store")
+    assert reopened.graph_names() == [G]
+    assert labels(reopened) == ["kept"]
+    reopened.close()
+
+
+def test_replace_graph_swaps_the_whole_graph():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("old")), (S, RDFS.comment, Literal("old too"))])
+    store.replace_graph(G, [(S, RDFS.label, Literal("new"))])
+    assert labels(store) == ["new"]
+
+
+def test_failure_while_replacing_keeps_the_old_graph():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
+
+    def triples_that_fail_half_way():
+        yield (S, RDFS.label, Literal("new"))
+        raise RuntimeError("the producer died")
+
+    with pytest.raises(RuntimeError):
+        store.replace_graph(G, triples_that_fail_half_way())
+    assert labels(store) == ["old"]
+
+
+def test_a_failing_update_changes_nothing():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
+    with pytest.raises(Exception):
+        # The second operation fails (no such graph), so the first must not stick.
+        store.update(f"DROP GRAPH <{G}> ; DROP GRAPH <http://example.org/absent>")
+    assert labels(store) == ["old"]
+
+
+def test_terms_round_trip_through_the_store():
+    store = OxigraphStore()
+    triples = [
+        (S, RDFS.label, Literal("Küche", lang="de")),
+        (S, URIRef("http://example.org/height"), Literal("0.303", datatype=XSD.double)),
+        (S, URIRef("http://example.org/part"), BNode("b1")),
+        (S, RDFS.comment, Literal('quote " and\nnewline')),
+    ]
+    store.replace_graph(G, triples)
+    got = store.query("CONSTRUCT { ?s ?p ?o } WHERE { GRAPH ?g { ?s ?p ?o } }", {"g": URIRef(G)})
+    objects = {str(p): o for _, p, o in got}
+    assert objects[str(RDFS.label)] == Literal("Küche", lang="de")
+    assert objects["http://example.org/height"] == Literal("0.303", datatype=XSD.double)
+    assert objects[str(RDFS.comment)] == Literal('quote " and\nnewline')
+    assert isinstance(objects["http://example.org/part"], BNode)
+
+
+def test_drop_graph_removes_only_that_graph():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
+    store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
+    store.drop_graph(G)
+    store.drop_graph("http://example.org/never-there")
+    assert store.graph_names() == [G + "2"]
+
+
+HOSTILE = 'x" } ; DROP ALL ; #'
+
+
+@pytest.mark.parametrize("value", [Literal(HOSTILE), HOSTILE])
+def test_a_bound_literal_stays_an_inert_literal(value):
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("safe"))])
+    rows = store.query("SELECT ?s ?label WHERE { GRAPH ?g { ?s ?p ?label } }", {"label": value})
+    assert len(rows) == 0
+    store.add_to_graph(G, [(S, RDFS.comment, Literal(HOSTILE))])
+    rows = store.query("SELECT ?s ?label WHERE { GRAPH ?g { ?s ?p ?label } }", {"label": value})
+    assert [row["s"] for row in rows] == [S]
+    assert store.graph_names() == [G]
+    assert labels(store) == sorted(["safe", HOSTILE])
+
+
+def test_a_hostile_iri_is_refused_not_pasted():
+    store = OxigraphStore()
+    with pytest.raises(BadInput) as caught:
+        store.query("SELECT * WHERE { ?s ?p ?o }", {"s": URIRef("http://x/> } ; DROP ALL ; #")})
+    assert caught.value.code == "bad_iri"
+
+
+@pytest.mark.parametrize("text", [
+    "INSERT DATA { GRAPH <http://example.org/g> { <http://a> <http://b> <http://c> } }",
+    "DROP ALL",
+    "PREFIX ex: <http://example.org/>\n# a comment\nDELETE WHERE { ?s ?p ?o }",
+    "clear all",
+    "LOAD <http://example.org/remote.ttl>",
+])
+def test_the_read_only_entry_point_refuses_updates(text):
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
+    assert looks_like_update(text)
+    with pytest.raises(BadInput) as caught:
+        store.query_limited(text, row_limit=10, time_limit=5)
+    assert caught.value.code == "update_refused"
+    assert labels(store) == ["kept"]
+
+
+def test_an_update_hidden_from_the_keyword_check_still_cannot_write():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
+    text = "SELECT * WHERE { ?s ?p ?o } ; DROP ALL"
+    assert not looks_like_update(text)
+    with pytest.raises(BadInput) as caught:
+        store.query_limited(text, row_limit=10, time_limit=5)
+    assert caught.value.code == "sparql_syntax"
+    assert labels(store) == ["kept"]
+
+
+def test_the_read_only_entry_point_enforces_the_row_limit():
+    store = OxigraphStore()
+    store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
+                            for i in range(20)])
+    rows = store.query_limited("SELECT ?s WHERE { ?s ?p ?o }", row_limit=20, time_limit=5)
+    assert isinstance(rows, Rows) and len(rows) == 20
+    with pytest.raises(BadInput) as caught:
+        store.query_limited("SELECT ?s WHERE { ?s ?p ?o }", row_limit=19, time_limit=5)
+    assert caught.value.code == "too_many_rows"
+
+
+def test_the_default_graph_is_the_union_of_all_graphs():
+    store = OxigraphStore()
+    store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
+    store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
+    rows = store.query_limited("SELECT ?o WHERE { ?s ?p ?o }", row_limit=10, time_limit=5)
+    assert sorted(str(row["o"]) for row in rows) == ["a", "b"]
+    assert store.query_limited("ASK { ?s ?p 'a' }", row_limit=10, time_limit=5) is True
+
+
+def test_a_syntax_error_names_the_problem():
+    store = OxigraphStore()
+    with pytest.raises(BadInput) as caught:
+        store.query_limited("SELECT ?s WHERE { ?s ?p }", row_limit=10, time_limit=5)
+    assert caught.value.code == "sparql_syntax"
+    assert "error" in caught.value.message.lower()
