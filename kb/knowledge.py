@@ -3,34 +3,23 @@ the named queries. The command line, the API and the web pages all call it."""
 
 from __future__ import annotations
 
-import re
+import threading
 from collections.abc import Sequence
+from functools import cached_property
 from pathlib import Path
 
 from kb.blobs import BlobStore
 from kb.errors import BadInput, NotFound
+from kb.identifiers import UID_PATTERN, check_uid
 from kb.queries import NamedQuery, load_named_queries
 from kb.settings import Settings
 from kb.store import Binding, GraphStore, OxigraphStore, QueryResult
+from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
 RESOURCE_KINDS = ("environments", "robots", "maps")
 
-_UID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
-
-
-def check_uid(uid: str, what: str = "uid") -> str:
-    """Return ``uid`` if it is a safe identifier (letters, digits, ``.``, ``_``, ``-``).
-
-    Raises
-    ------
-    BadInput
-        It is empty, too long, or has any other character.
-    """
-    if not isinstance(uid, str) or not _UID.match(uid):
-        raise BadInput(f"{what} {uid!r} is not valid: use 1 to 128 letters, digits, '.', '_' or '-', "
-                       "starting with a letter or digit", code="bad_uid")
-    return uid
+__all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
 
 
 class KnowledgeBase:
@@ -57,7 +46,33 @@ class KnowledgeBase:
         else:
             self.store = OxigraphStore(data / "store")
         self.blobs = BlobStore(data / "blobs")
+        self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
+        self._generation = 0
+        self._generation_lock = threading.Lock()
+
+    @cached_property
+    def service(self):
+        """The :class:`kb.service.MapService` answering map requests over this knowledge base."""
+        from kb.service import MapService
+
+        return MapService(self)
+
+    # -- change tracking ----------------------------------------------------------------
+
+    @property
+    def generation(self) -> int:
+        """A number that grows with every write through this knowledge base.
+
+        Caches of derived answers key on it, so a write makes them stale at once.
+        (pyoxigraph's on-disk store admits one process, so every write passes here.)
+        """
+        return self._generation
+
+    def changed(self) -> None:
+        """Record that something stored has changed."""
+        with self._generation_lock:
+            self._generation += 1
 
     # -- IRIs -------------------------------------------------------------------------
 
@@ -70,7 +85,7 @@ class KnowledgeBase:
     def uid_of(self, iri: str, kind: str) -> str | None:
         """The uid in ``iri`` if it is one of ours of ``kind``, else ``None``."""
         prefix = f"{self.settings.base_iri}{kind}/"
-        if iri.startswith(prefix) and _UID.match(iri[len(prefix):]):
+        if iri.startswith(prefix) and UID_PATTERN.match(iri[len(prefix):]):
             return iri[len(prefix):]
         return None
 

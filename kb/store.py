@@ -60,6 +60,9 @@ class GraphStore(Protocol):
     def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
         """Make ``graph`` hold exactly ``triples``; readers see the old or the new graph."""
 
+    def replace_graphs(self, graphs: Mapping[str, Iterable[Triple]]) -> None:
+        """Replace several graphs in one transaction: readers see all old or all new."""
+
     def drop_graph(self, graph: str) -> None:
         """Remove ``graph`` and its triples; no error if it does not exist."""
 
@@ -129,13 +132,22 @@ class OxigraphStore:
         self._store.extend(quads)
 
     def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
-        target = _named_node(graph)
+        self.replace_graphs({graph: triples})
+
+    def replace_graphs(self, graphs: Mapping[str, Iterable[Triple]]) -> None:
         # Everything is converted and serialised before the store is touched, so a
-        # failure while reading ``triples`` changes nothing. The drop and the insert
+        # failure while reading the triples changes nothing. The drops and inserts
         # then run as one SPARQL Update, which Oxigraph applies in one transaction.
-        data = ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
-                            format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
-        self._store.update(f"DROP SILENT GRAPH {target} ; INSERT DATA {{ GRAPH {target} {{\n{data}\n}} }}")
+        drops, blocks = [], []
+        for graph, triples in graphs.items():
+            target = _named_node(graph)
+            data = ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
+                                format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
+            drops.append(f"DROP SILENT GRAPH {target} ;\n")
+            blocks.append(f"GRAPH {target} {{\n{data}}}\n")
+        if drops:
+            # One INSERT DATA block, so a blank node shared by two graphs stays one node.
+            self._store.update("".join(drops) + "INSERT DATA {\n" + "".join(blocks) + "}")
 
     def drop_graph(self, graph: str) -> None:
         target = _named_node(graph)

@@ -1,7 +1,190 @@
-"""The JSON API for robots: environments, robots, map requests, map downloads."""
+"""The JSON API for robots: environments, robots, map requests, map downloads.
+
+Each view only adapts a data function of ``kb/`` to HTTP; the web pages call the same
+functions. Writes that store what a caller sends need ``Authorization: Bearer TOKEN``;
+reads, and map requests that only name stored resources, are public.
+"""
 
 from __future__ import annotations
 
-from flask import Blueprint
+import functools
+
+from flask import Blueprint, Response, jsonify, request, url_for
+
+from kb.blobs import sha256_hex
+from kb.environments import (add_octomap_revision, attach_semantic_map, description_graph,
+                             environment_record, list_environments, register_environment,
+                             upload_occupancy_map)
+from kb.errors import BadInput, UnsupportedMediaType
+from kb.maps import map_file, map_zip, read_map
+from kb.robots import list_robots, register_robot, robot_record
+from kb.service import MapRequest
+from kb.vocab import PREFIXES
+from server.app import current_kb
 
 api = Blueprint("api", __name__, url_prefix="/api")
+
+#: Downloads never change under their URL (their id is a content hash), so caches may
+#: keep them for a year without asking again.
+IMMUTABLE = "public, max-age=31536000, immutable"
+
+
+def requires_token(view):
+    """Refuse the request (401, or 403 for a revoked token) without a valid bearer token."""
+    @functools.wraps(view)
+    def guarded(*args, **kwargs):
+        current_kb().tokens.authenticate(request.headers.get("Authorization"))
+        return view(*args, **kwargs)
+    return guarded
+
+
+def _upload(name: str, *, required: bool = True) -> tuple[bytes | None, str | None]:
+    """The bytes and file name of multipart field ``name``."""
+    if request.mimetype != "multipart/form-data":
+        raise UnsupportedMediaType("send this request as multipart/form-data")
+    stored = request.files.get(name)
+    if stored is None:
+        if name in request.form:
+            return request.form[name].encode("utf-8"), None
+        if required:
+            raise BadInput(f"the multipart field {name!r} (a file) is missing", code="missing_file")
+        return None, None
+    return stored.read(), stored.filename
+
+
+def _turtle_wanted() -> bool:
+    best = request.accept_mimetypes.best_match(["application/json", "text/turtle"])
+    return best == "text/turtle"
+
+
+def _turtle(iri: str) -> Response:
+    graph = description_graph(current_kb(), iri)
+    for prefix, namespace in PREFIXES.items():
+        graph.bind(prefix, namespace)
+    return Response(graph.serialize(format="turtle"), mimetype="text/turtle")
+
+
+# -- environments ------------------------------------------------------------------
+
+@api.get("/environments")
+def environments():
+    return jsonify(list_environments(current_kb()))
+
+
+@api.post("/environments")
+@requires_token
+def create_environment():
+    octomap, octomap_name = _upload("octomap", required=False)
+    description, description_name = _upload("description", required=False)
+    record = register_environment(
+        current_kb(), request.form.get("uid", ""), octomap=octomap, octomap_name=octomap_name,
+        label=request.form.get("label"), floor_height=request.form.get("floor_height", 0.0),
+        description=description, description_name=description_name)
+    response = jsonify(record)
+    response.status_code = 201
+    response.headers["Location"] = url_for("api.environment", uid=record["uid"])
+    return response
+
+
+@api.get("/environments/<uid>")
+def environment(uid: str):
+    record = environment_record(current_kb(), uid)
+    return _turtle(record["iri"]) if _turtle_wanted() else jsonify(record)
+
+
+@api.post("/environments/<uid>/octomaps")
+@requires_token
+def add_octomap(uid: str):
+    octomap, name = _upload("octomap")
+    return jsonify(add_octomap_revision(current_kb(), uid, octomap, name)), 201
+
+
+@api.post("/environments/<uid>/semantic-maps")
+@requires_token
+def add_semantic_map(uid: str):
+    data, name = _upload("semantic_map")
+    return jsonify(attach_semantic_map(current_kb(), uid, data, name)), 201
+
+
+@api.post("/environments/<uid>/maps")
+@requires_token
+def add_occupancy_map(uid: str):
+    yaml_data, _ = _upload("yaml")
+    image, _ = _upload("image")
+    return jsonify(upload_occupancy_map(current_kb(), uid, yaml_data, image)), 201
+
+
+# -- robots ------------------------------------------------------------------------
+
+@api.get("/robots")
+def robots():
+    return jsonify(list_robots(current_kb()))
+
+
+@api.post("/robots")
+@requires_token
+def create_robot():
+    description, name = _upload("description")
+    uid = request.form.get("uid", "")
+    register_robot(current_kb(), uid, description, name)
+    current_kb().changed()
+    response = jsonify(robot_record(current_kb(), uid))
+    response.status_code = 201
+    response.headers["Location"] = url_for("api.robot", uid=uid)
+    return response
+
+
+@api.get("/robots/<uid>")
+def robot(uid: str):
+    record = robot_record(current_kb(), uid)
+    return _turtle(record["iri"]) if _turtle_wanted() else jsonify(record)
+
+
+# -- map requests and maps ------------------------------------------------------------
+
+@api.post("/map-requests")
+def map_request():
+    if not request.is_json:
+        raise UnsupportedMediaType("send the map request as application/json")
+    body = request.get_json(silent=True)
+    if body is None:
+        raise BadInput("the request body is not valid JSON", code="bad_json")
+    parsed = MapRequest.from_json(body)
+    if parsed.srdl is not None:
+        # Attaching a description stores it: that is a write.
+        current_kb().tokens.authenticate(request.headers.get("Authorization"))
+    return jsonify(current_kb().service.request(parsed))
+
+
+@api.get("/maps/<map_id>")
+def map_metadata(map_id: str):
+    record = read_map(current_kb(), map_id)
+    return _turtle(record.iri) if _turtle_wanted() else jsonify(record.to_json(current_kb()))
+
+
+@api.get("/maps/<map_id>.<role>")
+def map_download(map_id: str, role: str):
+    knowledge_base = current_kb()
+    record = read_map(knowledge_base, map_id)
+    if role == "zip":
+        data = map_zip(knowledge_base, record)
+        tag, media_type, name = sha256_hex(data), "application/zip", f"{map_id}.zip"
+    else:
+        if role in record.files and request.if_none_match.contains(record.files[role].sha256):
+            return _not_modified(record.files[role].sha256)
+        data, stored = map_file(knowledge_base, record, role)
+        tag, media_type, name = stored.sha256, stored.media_type, stored.file_name
+    if request.if_none_match.contains(tag):
+        return _not_modified(tag)
+    response = Response(data, mimetype=media_type)
+    response.set_etag(tag)
+    response.headers["Cache-Control"] = IMMUTABLE
+    response.headers["Content-Disposition"] = f'attachment; filename="{name}"'
+    return response
+
+
+def _not_modified(tag: str) -> Response:
+    response = Response(status=304)
+    response.set_etag(tag)
+    response.headers["Cache-Control"] = IMMUTABLE
+    return response

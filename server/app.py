@@ -53,6 +53,12 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     app.register_blueprint(ui)
     register_error_handlers(app)
 
+    @app.get("/openapi.json")
+    def openapi():
+        from server.openapi import openapi_document
+
+        return jsonify(openapi_document())
+
     @app.get("/healthz")
     def healthz():
         graphs = len(current_kb().store.graph_names())

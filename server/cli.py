@@ -28,7 +28,8 @@ def main() -> None:
               help="Data directory (default $ROBOEARTH_DATA or ./roboearth-data).")
 @click.option("--host", default="127.0.0.1", show_default=True)
 @click.option("--port", default=5000, show_default=True, type=int)
-def serve(data_dir: str | None, host: str, port: int) -> None:
+@click.option("--demo", is_flag=True, help="Seed a demo environment and robot if they are missing.")
+def serve(data_dir: str | None, host: str, port: int, demo: bool) -> None:
     """Run the web service on its embedded on-disk store (one process, threads)."""
     from werkzeug.serving import run_simple
 
@@ -36,5 +37,49 @@ def serve(data_dir: str | None, host: str, port: int) -> None:
 
     config = {"data": data_dir} if data_dir else {}
     app = create_app(config)
-    click.echo(f"serving {app.extensions['roboearth'].settings.data} on http://{host}:{port}/")
+    knowledge_base = app.extensions["roboearth"]
+    if demo:
+        from kb.demo import seed_demo
+
+        for added in seed_demo(knowledge_base):
+            click.echo(f"demo: added {added}")
+    click.echo(f"serving {knowledge_base.settings.data} on http://{host}:{port}/")
     run_simple(host, port, app, threaded=True)
+
+
+@main.group()
+def token() -> None:
+    """Write tokens: robots and people send one as 'Authorization: Bearer TOKEN'."""
+
+
+def _tokens(data_dir: str | None):
+    from kb.settings import Settings
+    from kb.tokens import TokenRegistry
+
+    settings = Settings.load({"data": data_dir} if data_dir else {})
+    return TokenRegistry(settings.data)
+
+
+@token.command("create")
+@click.argument("name")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="Data directory.")
+def token_create(name: str, data_dir: str | None) -> None:
+    """Make a token called NAME and print it, once; only its hash is stored."""
+    click.echo(_tokens(data_dir).create(name))
+
+
+@token.command("revoke")
+@click.argument("name")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="Data directory.")
+def token_revoke(name: str, data_dir: str | None) -> None:
+    """Revoke the token called NAME: requests with it are then refused (403)."""
+    _tokens(data_dir).revoke(name)
+    click.echo(f"revoked {name}")
+
+
+@token.command("list")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="Data directory.")
+def token_list(data_dir: str | None) -> None:
+    """List the tokens' names, when they were made and whether they are revoked."""
+    for name, entry in sorted(_tokens(data_dir).names().items()):
+        click.echo(f"{name}\t{entry['created']}\t{'revoked' if entry['revoked'] else 'active'}")

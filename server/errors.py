@@ -7,7 +7,7 @@ import logging
 from flask import Flask, jsonify
 from werkzeug.exceptions import HTTPException
 
-from kb.errors import RoboEarthError
+from kb.errors import PayloadTooLarge, RoboEarthError
 
 log = logging.getLogger(__name__)
 
@@ -28,8 +28,16 @@ def register_error_handlers(app: Flask) -> None:
 
     @app.errorhandler(HTTPException)
     def http_error(error: HTTPException):
+        if error.code == 413:
+            limit = app.config.get("MAX_CONTENT_LENGTH")
+            return error_response(413, PayloadTooLarge.code,
+                                  f"the request body is over the upload limit of {limit} bytes "
+                                  "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
         code = (error.name or "error").lower().replace(" ", "_")
-        return error_response(error.code or 500, code, error.description or error.name)
+        response = error_response(error.code or 500, code, error.description or error.name)
+        if error.code == 405 and hasattr(error, "valid_methods") and error.valid_methods:
+            response.headers["Allow"] = ", ".join(error.valid_methods)
+        return response
 
     @app.errorhandler(Exception)
     def unexpected_error(error: Exception):

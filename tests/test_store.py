@@ -160,3 +160,13 @@ def test_a_syntax_error_names_the_problem():
         store.query_limited("SELECT ?s WHERE { ?s ?p }", row_limit=10, time_limit=5)
     assert caught.value.code == "sparql_syntax"
     assert "error" in caught.value.message.lower()
+
+
+def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_nodes():
+    store = OxigraphStore()
+    shared = BNode("box")
+    store.replace_graphs({G: [(S, RDFS.seeAlso, shared)], G + "2": [(shared, RDFS.label, Literal("box"))]})
+    rows = store.query("SELECT ?label WHERE { GRAPH ?a { ?s ?p ?box } GRAPH ?b { ?box ?q ?label } }")
+    assert [str(row["label"]) for row in rows] == ["box"]
+    store.replace_graphs({G: [], G + "2": [(S, RDFS.label, Literal("new"))]})
+    assert store.graph_names() == [G + "2"]

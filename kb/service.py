@@ -1,0 +1,333 @@
+"""Map requests: which maps of an environment suit a robot, made once and kept as knowledge.
+
+A request names an environment (a uid, or a read-only SPARQL query binding
+``?environment``) and a robot (a stored robot's uid, or an SRDL document, stored so the
+next request can name it). The service derives the robot's laser height and body band,
+turns them into voxel layers of the environment's current OctoMap, asks the knowledge
+base (``queries/suitable-maps.rq``) whether maps over exactly those layers exist, makes
+the missing ones, and answers with every map of the environment that suits the robot.
+
+Two robots whose lasers lie in the same voxel layer get the same localization map:
+map ids are hashes of what determines a map's content, so reuse is exact.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from rdflib import Literal, URIRef
+from rdflib.namespace import PROV, RDF
+
+from kb.environments import environment_facts
+from kb.errors import BadInput, Conflict, NotFound
+from kb.grid import band_layers, layer_index, project_layers, to_pgm, to_png, to_yaml
+from kb.identifiers import check_uid
+from kb.knowledge import KnowledgeBase
+from kb.maps import (MapRecord, double, file_triples, generated_map_id, integer, map_header,
+                     now_literal, read_map, software_agent, store_file)
+from kb.octomap import OctoMap, read_octomap
+from kb.robots import RobotInfo, load_robot_model, register_robot, robot_info
+from kb.vocab import RE, ROBOEARTH
+
+#: Kinds of map the service makes itself, in the order an answer lists them.
+GENERATED_KINDS = ("localization", "navigation")
+#: Kinds of map that come back with every answer for the environment, as they are.
+ATTACHED_KINDS = ("occupancy", "semantic")
+
+
+@dataclass(frozen=True)
+class MapRequest:
+    """A robot's request for the maps of one environment, as the API's JSON gives it."""
+
+    environment: str | None = None
+    environment_query: str | None = None
+    robot: str | None = None
+    srdl: str | None = None
+    laser: str | None = None
+    joint_positions: Mapping[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def from_json(cls, body: object) -> MapRequest:
+        """Validate a request body; every problem is a :class:`BadInput` naming the field."""
+        if not isinstance(body, dict):
+            raise BadInput("the map request must be a JSON object", code="bad_request_body")
+        known = {"environment", "environment_query", "robot", "srdl", "laser", "joint_positions"}
+        unknown = sorted(set(body) - known)
+        if unknown:
+            raise BadInput(f"unknown field(s) in the map request: {', '.join(unknown)}; "
+                           f"expected some of: {', '.join(sorted(known))}", code="unknown_field")
+        for name in ("environment", "environment_query", "robot", "srdl", "laser"):
+            if body.get(name) is not None and not isinstance(body[name], str):
+                raise BadInput(f"{name} must be a string", code="bad_field")
+        if (body.get("environment") is None) == (body.get("environment_query") is None):
+            raise BadInput("give exactly one of environment (a uid) and environment_query (SPARQL)",
+                           code="bad_environment")
+        if body.get("robot") is None and body.get("srdl") is None:
+            raise BadInput("give robot (a stored robot's uid) or srdl (its description)", code="bad_robot")
+        if body.get("environment") is not None:
+            check_uid(body["environment"], "environment")
+        if body.get("robot") is not None:
+            check_uid(body["robot"], "robot")
+        joints = body.get("joint_positions") or {}
+        if not isinstance(joints, dict):
+            raise BadInput("joint_positions must be an object of joint name to number", code="bad_joint")
+        positions = {}
+        for name, value in joints.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise BadInput(f"joint_positions[{name!r}] must be a finite number, got {value!r}",
+                               code="bad_joint")
+            positions[str(name)] = float(value)
+        return cls(body.get("environment"), body.get("environment_query"), body.get("robot"),
+                   body.get("srdl"), body.get("laser"), positions)
+
+    def cache_key(self, environment: str, robot: str) -> tuple:
+        return (environment, robot, self.laser, tuple(sorted(self.joint_positions.items())))
+
+
+@dataclass(frozen=True)
+class _Planned:
+    kind: str
+    map_id: str
+    first_layer: int
+    last_layer: int
+
+
+class MapService:
+    """Answers map requests over one knowledge base; safe to call from many threads."""
+
+    def __init__(self, knowledge_base: KnowledgeBase) -> None:
+        self.kb = knowledge_base
+        self._map_locks: dict[str, threading.Lock] = {}
+        self._locks_lock = threading.Lock()
+        self._octomaps: OrderedDict[str, OctoMap] = OrderedDict()
+        self._octomaps_lock = threading.Lock()
+        self._answers: dict[tuple, tuple[int, dict]] = {}
+
+    # -- the request -------------------------------------------------------------------
+
+    def request(self, request: MapRequest) -> dict:
+        """Resolve, reuse or make, and answer ``{"environment", "robot", "maps"}``.
+
+        Raises
+        ------
+        BadInput, NotFound, Conflict
+            An unknown or ambiguous environment, an unknown robot, a robot without a
+            base laser, joint positions outside their limits, an environment without an
+            OctoMap.
+        """
+        if request.environment is not None and request.srdl is None:
+            # The hot path: a robot that asked before, named by uids. No query at all.
+            cached = self._cached(request.cache_key(request.environment, request.robot))
+            if cached is not None:
+                return cached
+        environment = self.resolve_environment(request)
+        robot = self.resolve_robot(request)
+        key = request.cache_key(environment, robot)
+        cached = self._cached(key)
+        if cached is not None:
+            return cached
+
+        facts = environment_facts(self.kb, environment)
+        if facts["octomap"] is None:
+            raise Conflict(f"environment {environment!r} has no OctoMap to make maps from; upload one "
+                           f"with POST /api/environments/{environment}/octomaps", code="no_octomap")
+        octomap_id = self.kb.uid_of(facts["octomap"], "maps")
+        octomap_record = read_map(self.kb, octomap_id)
+        info = self.robot_shape(robot, request)
+        plan = self.plan(facts, octomap_record, info)
+
+        answers = [octomap_record.to_json(self.kb, generated=False)]
+        robot_iri = self.kb.iri("robots", robot)
+        for planned in plan:
+            record, generated = self._reuse_or_make(planned, facts, octomap_record, robot_iri, info)
+            answers.append(record.to_json(self.kb, generated=generated))
+        for row in self.kb.run("environment-maps", environment=URIRef(facts["iri"])):
+            if str(row["kind"]) in ATTACHED_KINDS:
+                answers.append(read_map(self.kb, self.kb.uid_of(str(row["map"]), "maps"))
+                               .to_json(self.kb, generated=False))
+        answer = {"environment": environment, "robot": robot,
+                  "laser": {"link": info.laser.link, "iri": info.laser.iri, "height": info.laser.height},
+                  "maps": answers}
+        reused = copy.deepcopy(answer)
+        for entry in reused["maps"]:
+            entry["generated"] = False
+        self._answers[key] = (self.kb.generation, reused)
+        return answer
+
+    def _cached(self, key: tuple) -> dict | None:
+        """A previous answer, if nothing has been stored since it was given."""
+        cached = self._answers.get(key)
+        if cached is not None and cached[0] == self.kb.generation:
+            return copy.deepcopy(cached[1])
+        return None
+
+    def resolve_environment(self, request: MapRequest) -> str:
+        """The uid of the one environment the request names or its query matches."""
+        if request.environment is not None:
+            environment_facts(self.kb, request.environment)  # NotFound if unknown
+            return request.environment
+        result = self.kb.public_query(request.environment_query)
+        if not hasattr(result, "variables") or "environment" not in result.variables:
+            raise BadInput("environment_query must be a SELECT that binds ?environment",
+                           code="bad_environment_query")
+        matched: dict[str, str] = {}
+        for row in result:
+            value = row.get("environment")
+            if not isinstance(value, URIRef):
+                continue
+            for owner in self.kb.run("environment-of", resource=value):
+                uid = self.kb.uid_of(str(owner["environment"]), "environments")
+                if uid is not None:
+                    matched[uid] = str(value)
+        if len(matched) != 1:
+            listing = sorted(matched)
+            what = "no environment" if not listing else f"{len(listing)} environments ({', '.join(listing)})"
+            raise Conflict(f"environment_query matched {what}; it must match exactly one",
+                           code="ambiguous_environment" if listing else "no_environment",
+                           details={"matched": listing})
+        return next(iter(matched))
+
+    def resolve_robot(self, request: MapRequest) -> str:
+        """The uid of the stored robot, registering an attached SRDL first."""
+        if request.srdl is None:
+            return request.robot
+        data = request.srdl.encode("utf-8")
+        uid = request.robot or "srdl-" + hashlib.sha256(data).hexdigest()[:16]
+        if self._robot_exists(uid):
+            if request.robot is not None:
+                raise Conflict(f"robot {uid!r} exists already; name it without srdl, or choose another uid",
+                               code="robot_exists")
+            return uid
+        register_robot(self.kb, uid, data, None)
+        self.kb.changed()
+        return uid
+
+    def _robot_exists(self, uid: str) -> bool:
+        return len(self.kb.run("robots", robot=URIRef(self.kb.iri("robots", uid)))) > 0
+
+    def robot_shape(self, robot: str, request: MapRequest) -> RobotInfo:
+        """The robot's laser and bounding box at the requested joint positions."""
+        if not self._robot_exists(robot):
+            raise NotFound(f"no robot {robot!r}")
+        model = load_robot_model(self.kb, robot)
+        return robot_info(model, laser=request.laser, joint_positions=dict(request.joint_positions))
+
+    def plan(self, facts: dict, octomap_record: MapRecord, info: RobotInfo) -> list[_Planned]:
+        """The maps this robot needs, as voxel layers of the environment's OctoMap."""
+        resolution = float(octomap_record.parameters["resolution"])
+        threshold = self.kb.settings.occupancy_threshold
+        floor = facts["floor_height"]
+        laser_layer = layer_index(floor + info.laser.height, resolution)
+        bottom = floor + info.bounding_box_min[2] + self.kb.settings.ground_clearance
+        top = floor + info.bounding_box_max[2]
+        if not top > bottom:
+            raise BadInput(f"robot's body from {bottom:.3f} m to {top:.3f} m leaves no band to project "
+                           f"(ground clearance {self.kb.settings.ground_clearance} m)", code="empty_band")
+        first, last = band_layers(bottom, top, resolution)
+        sha = octomap_record.files[_octomap_role(octomap_record)].sha256
+        environment = facts["iri"]
+        return [
+            _Planned("localization", generated_map_id(environment, sha, "localization", laser_layer,
+                                                      laser_layer, threshold), laser_layer, laser_layer),
+            _Planned("navigation", generated_map_id(environment, sha, "navigation", first, last, threshold),
+                     first, last),
+        ]
+
+    # -- reuse or make -------------------------------------------------------------------
+
+    def find_suitable(self, octomap_iri: str, kind: str, first_layer: int, last_layer: int) -> list[str]:
+        """Ids of stored maps of ``kind`` over exactly these layers of this OctoMap revision."""
+        rows = self.kb.run("suitable-maps", octomap=URIRef(octomap_iri), kind=Literal(kind),
+                           minLayer=integer(first_layer), maxLayer=integer(last_layer),
+                           threshold=double(self.kb.settings.occupancy_threshold))
+        return sorted(self.kb.uid_of(str(row["map"]), "maps") for row in rows)
+
+    def _reuse_or_make(self, planned: _Planned, facts: dict, octomap_record: MapRecord,
+                       robot_iri: str, info: RobotInfo) -> tuple[MapRecord, bool]:
+        with self._lock_for(planned.map_id):
+            found = self.find_suitable(octomap_record.iri, planned.kind, planned.first_layer, planned.last_layer)
+            if found:
+                record = read_map(self.kb, found[0])
+                if robot_iri not in record.robots:
+                    self.kb.store.add_to_graph(record.iri, [(URIRef(record.iri), RE.servedRobot, URIRef(robot_iri))])
+                    self.kb.changed()
+                    record.robots = sorted(record.robots + [robot_iri])
+                return record, False
+            self._make(planned, facts, octomap_record, robot_iri)
+            self.kb.changed()
+            return read_map(self.kb, planned.map_id), True
+
+    def _lock_for(self, map_id: str) -> threading.Lock:
+        with self._locks_lock:
+            return self._map_locks.setdefault(map_id, threading.Lock())
+
+    def _make(self, planned: _Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
+        octomap = self._octomap(octomap_record)
+        threshold = self.kb.settings.occupancy_threshold
+        grid = project_layers(octomap, planned.first_layer, planned.last_layer, threshold)
+        image_name = f"{planned.map_id}.pgm"
+        # Blobs first, then the graph in one transaction: a crash in between leaves an
+        # unreferenced file, never a map that points at nothing.
+        files = [store_file(self.kb, "pgm", to_pgm(grid), image_name),
+                 store_file(self.kb, "png", to_png(grid), f"{planned.map_id}.png"),
+                 store_file(self.kb, "yaml", to_yaml(grid, image_name), f"{planned.map_id}.yaml")]
+        iri = URIRef(self.kb.iri("maps", planned.map_id))
+        resolution = octomap.resolution
+        activity = URIRef(f"{iri}#generation")
+        agent, agent_triples = software_agent(self.kb)
+        rows, cols = grid.cells.shape
+        triples = map_header(self.kb, planned.map_id, planned.kind, facts["iri"]) + [
+            (iri, PROV.wasDerivedFrom, URIRef(octomap_record.iri)),
+            (iri, PROV.wasDerivedFrom, URIRef(robot_iri)),
+            (iri, RE.servedRobot, URIRef(robot_iri)),
+            (iri, RE.minLayer, integer(planned.first_layer)),
+            (iri, RE.maxLayer, integer(planned.last_layer)),
+            (iri, RE.minHeight, double(planned.first_layer * resolution)),
+            (iri, RE.maxHeight, double((planned.last_layer + 1) * resolution)),
+            (iri, RE.resolution, double(grid.resolution)),
+            (iri, RE.occupancyThreshold, double(threshold)),
+            (iri, RE.floorHeight, double(facts["floor_height"])),
+            (iri, RE.widthCells, integer(cols)),
+            (iri, RE.heightCells, integer(rows)),
+            (iri, RE.originX, double(grid.origin[0])),
+            (iri, RE.originY, double(grid.origin[1])),
+            (iri, ROBOEARTH.linkToMapFile, Literal(f"/api/maps/{planned.map_id}.yaml")),
+            (iri, ROBOEARTH.linkToImageFile, Literal(f"/api/maps/{planned.map_id}.pgm")),
+            (iri, PROV.generatedAtTime, now_literal()),
+            (iri, PROV.wasGeneratedBy, activity),
+            (activity, RDF.type, PROV.Activity),
+            (activity, RDF.type, RE.MapRequest),
+            (activity, PROV.used, URIRef(octomap_record.iri)),
+            (activity, PROV.used, URIRef(robot_iri)),
+            (activity, PROV.wasAssociatedWith, agent),
+            (activity, PROV.endedAtTime, now_literal()),
+        ] + agent_triples
+        if planned.kind == "navigation":
+            triples.append((iri, RE.groundClearance, double(self.kb.settings.ground_clearance)))
+        for stored in files:
+            triples += file_triples(iri, stored)
+        self.kb.store.replace_graph(str(iri), triples)
+
+    def _octomap(self, record: MapRecord) -> OctoMap:
+        """The decoded OctoMap of a revision (the last few are kept decoded)."""
+        sha = record.files[_octomap_role(record)].sha256
+        with self._octomaps_lock:
+            if sha in self._octomaps:
+                self._octomaps.move_to_end(sha)
+                return self._octomaps[sha]
+        octomap = read_octomap(self.kb.blobs.get(sha))
+        with self._octomaps_lock:
+            self._octomaps[sha] = octomap
+            while len(self._octomaps) > 4:
+                self._octomaps.popitem(last=False)
+        return octomap
+
+
+def _octomap_role(record: MapRecord) -> str:
+    return "ot" if "ot" in record.files else "bt"

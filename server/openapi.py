@@ -1,0 +1,129 @@
+"""The OpenAPI 3.1 description of every route, served at ``/openapi.json``.
+
+A test checks that every route of the application appears here, and schemathesis
+runs over it: a route added without its description fails the suite.
+"""
+
+from __future__ import annotations
+
+import kb
+
+_ERROR = {"$ref": "#/components/responses/Error"}
+_UID = {"type": "string", "pattern": r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"}
+_JSON_OBJECT = {"application/json": {"schema": {"type": "object"}}}
+_JSON_ARRAY = {"application/json": {"schema": {"type": "array", "items": {"type": "object"}}}}
+_RESOURCE = {**_JSON_OBJECT, "text/turtle": {"schema": {"type": "string"}}}
+_BEARER = [{"bearer": []}]
+
+
+def _path_uid(name: str = "uid") -> dict:
+    return {"name": name, "in": "path", "required": True, "schema": _UID}
+
+
+def _multipart(properties: dict, required: list[str]) -> dict:
+    return {"required": True, "content": {"multipart/form-data": {
+        "schema": {"type": "object", "properties": properties, "required": required}}}}
+
+
+_FILE = {"type": "string", "format": "binary"}
+_WRITE_ERRORS = {"400": _ERROR, "401": _ERROR, "403": _ERROR, "404": _ERROR, "409": _ERROR,
+                 "413": _ERROR, "415": _ERROR}
+
+
+def openapi_document() -> dict:
+    """The document; built on each call so that it is always the code's own."""
+    return {
+        "openapi": "3.1.0",
+        "info": {"title": "RoboEarth map service", "version": kb.__version__,
+                 "description": "Robots share OctoMaps and self-descriptions and get 2D maps "
+                                "(map_server files) cut for their own shape."},
+        "components": {
+            "securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}},
+            "responses": {"Error": {"description": "An error", "content": {"application/json": {"schema": {
+                "type": "object", "required": ["error"],
+                "properties": {"error": {"type": "object", "required": ["code", "message"], "properties": {
+                    "code": {"type": "string"}, "message": {"type": "string"}}}}}}}}},
+        },
+        "paths": {
+            "/healthz": {"get": {"summary": "Liveness and store check",
+                                 "responses": {"200": {"description": "OK", "content": _JSON_OBJECT}}}},
+            "/openapi.json": {"get": {"summary": "This document",
+                                      "responses": {"200": {"description": "OK", "content": _JSON_OBJECT}}}},
+            "/api/environments": {
+                "get": {"summary": "List environments",
+                        "responses": {"200": {"description": "Environments", "content": _JSON_ARRAY}}},
+                "post": {"summary": "Register an environment: an OctoMap and/or an RDF description",
+                         "security": _BEARER,
+                         "requestBody": _multipart({"uid": _UID, "label": {"type": "string"},
+                                                    "floor_height": {"type": "number"},
+                                                    "octomap": _FILE, "description": _FILE}, ["uid"]),
+                         "responses": {"201": {"description": "Created", "content": _JSON_OBJECT},
+                                       **_WRITE_ERRORS}},
+            },
+            "/api/environments/{uid}": {"get": {
+                "summary": "One environment, its OctoMap and its maps (JSON, or Turtle by Accept)",
+                "parameters": [_path_uid()],
+                "responses": {"200": {"description": "The environment", "content": _RESOURCE},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/environments/{uid}/octomaps": {"post": {
+                "summary": "Upload a new OctoMap revision and make it current", "security": _BEARER,
+                "parameters": [_path_uid()],
+                "requestBody": _multipart({"octomap": _FILE}, ["octomap"]),
+                "responses": {"201": {"description": "Added", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/semantic-maps": {"post": {
+                "summary": "Attach a KnowRob semantic environment map (OWL)", "security": _BEARER,
+                "parameters": [_path_uid()],
+                "requestBody": _multipart({"semantic_map": _FILE}, ["semantic_map"]),
+                "responses": {"201": {"description": "Attached", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/maps": {"post": {
+                "summary": "Upload a robot's own 2D map (map_server YAML and image)", "security": _BEARER,
+                "parameters": [_path_uid()],
+                "requestBody": _multipart({"yaml": _FILE, "image": _FILE}, ["yaml", "image"]),
+                "responses": {"201": {"description": "Stored", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/robots": {
+                "get": {"summary": "List robots",
+                        "responses": {"200": {"description": "Robots", "content": _JSON_ARRAY}}},
+                "post": {"summary": "Register a robot from its URDF or SRDL (RDF/XML or Turtle)",
+                         "security": _BEARER,
+                         "requestBody": _multipart({"uid": _UID, "description": _FILE}, ["uid", "description"]),
+                         "responses": {"201": {"description": "Created", "content": _JSON_OBJECT},
+                                       **_WRITE_ERRORS}},
+            },
+            "/api/robots/{uid}": {"get": {
+                "summary": "One robot: its base laser, bounding box and served maps (JSON, or Turtle)",
+                "parameters": [_path_uid()],
+                "responses": {"200": {"description": "The robot", "content": _RESOURCE},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/map-requests": {"post": {
+                "summary": "The maps of an environment that suit a robot, made if missing",
+                "description": "Public when it names stored resources; attaching srdl stores a robot "
+                               "and needs a bearer token.",
+                "requestBody": {"required": True, "content": {"application/json": {"schema": {
+                    "type": "object",
+                    "properties": {
+                        "environment": _UID, "environment_query": {"type": "string"},
+                        "robot": _UID, "srdl": {"type": "string"}, "laser": {"type": "string"},
+                        "joint_positions": {"type": "object", "additionalProperties": {"type": "number"}},
+                    }}}}},
+                "responses": {"200": {"description": "The maps", "content": _JSON_OBJECT},
+                              "400": _ERROR, "401": _ERROR, "403": _ERROR, "404": _ERROR,
+                              "409": _ERROR, "415": _ERROR, "503": _ERROR}}},
+            "/api/maps/{map_id}": {"get": {
+                "summary": "One map's metadata (JSON, or its graph as Turtle)",
+                "parameters": [_path_uid("map_id")],
+                "responses": {"200": {"description": "The map", "content": _RESOURCE},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/maps/{map_id}.{role}": {"get": {
+                "summary": "A map's file: pgm, yaml, png, zip (YAML + image), bt or ot",
+                "parameters": [_path_uid("map_id"),
+                               {"name": "role", "in": "path", "required": True,
+                                "schema": {"type": "string", "enum": ["pgm", "yaml", "png", "zip", "bt", "ot", "owl"]}}],
+                "responses": {"200": {"description": "The file",
+                                      "content": {"application/octet-stream": {"schema": _FILE}}},
+                              "304": {"description": "Not modified (If-None-Match)"},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/sparql/examples": {"get": {
+                "summary": "The named queries (name, description, parameters, text)",
+                "responses": {"200": {"description": "Queries", "content": _JSON_ARRAY}}}},
+        },
+    }
