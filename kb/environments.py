@@ -297,3 +297,15 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
     knowledge_base.store.replace_graph(str(iri), graph)
     knowledge_base.changed()
     return read_map(knowledge_base, map_id).to_json(knowledge_base)
+
+
+def octomap_extent_of(knowledge_base: KnowledgeBase, map_id: str) -> dict | None:
+    """The stored extent (min and max xyz, metres) of an OctoMap revision, if recorded."""
+    box = {}
+    iri = URIRef(knowledge_base.iri("maps", map_id))
+    for subject, predicate, obj in knowledge_base.run("graph", graph=iri):
+        if str(subject) == f"{iri}#extent":
+            box[predicate] = float(obj.toPython())
+    if len(box) < 6:
+        return None
+    return {"min": [box[RE.minX], box[RE.minY], box[RE.minZ]], "max": [box[RE.maxX], box[RE.maxY], box[RE.maxZ]]}
