@@ -284,3 +284,31 @@ def _term_from_ox(term) -> Term:
             return Literal(term.value)
         return Literal(term.value, datatype=URIRef(term.datatype.value))
     raise TypeError(f"unsupported term from the store: {term!r}")
+
+
+# -- parsing (pyoxigraph's parsers are ~40x faster than rdflib's on KnowRob files) ---------
+
+_PARSE_FORMATS = {"xml": ox.RdfFormat.RDF_XML, "turtle": ox.RdfFormat.TURTLE,
+                  "ntriples": ox.RdfFormat.N_TRIPLES}
+
+
+def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Triple]:
+    """Parse an RDF document into triples of rdflib terms (named graphs are merged).
+
+    ``format`` is ``xml`` (RDF/XML), ``turtle`` or ``ntriples``. The caller makes
+    untrusted RDF/XML safe first (no DTD: see :mod:`kb.srdl`); this parser never
+    fetches anything.
+
+    Raises
+    ------
+    BadInput
+        The document does not parse (``code="bad_rdf"``, with the parser's message).
+    """
+    try:
+        quads = ox.parse(data, format=_PARSE_FORMATS[format], base_iri=base_iri)
+        return [(_term_from_ox(q.subject), _term_from_ox(q.predicate), _term_from_ox(q.object))
+                for q in quads]
+    except SyntaxError as error:
+        raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
+    except ValueError as error:
+        raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None

@@ -1,0 +1,247 @@
+"""Transform chains, the base laser's pose and the robot's bounding box (numpy).
+
+Frames: every pose is a 4x4 homogeneous transform into the root link's frame, which
+robots place on the floor (REP-120's ``base_footprint``); heights are its z, in metres.
+A joint at position q moves its child by ``origin · motion(q)``: a rotation by q radians
+about the joint's unit axis (revolute, continuous) or a translation by q metres along it
+(prismatic). Joints not named in a request sit at 0 (mimic joints follow their leader).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from kb.errors import BadInput
+from kb.robot_model import MOVABLE_TYPES, RobotModel
+
+#: Link names that say "laser scanner" (matched case-insensitively, anywhere in the name).
+LASER_NAME = re.compile(r"laser|scan|lidar|range|hokuyo|sick", re.IGNORECASE)
+#: Below this height (m) a candidate is a virtual frame on the floor, not a sensor.
+FLOOR_FRAME_HEIGHT = 0.02
+#: Candidates closer in height than this (m) are the same laser for map purposes.
+SAME_HEIGHT = 0.001
+_NAMESPACE_PREFIX = re.compile(r"^\$\{[^}]*\}")
+
+
+def joint_positions(model: RobotModel, requested: Mapping[str, float] | None) -> dict[str, float]:
+    """Every movable joint's position: the requested ones (checked), mimic joints, else 0.
+
+    Raises
+    ------
+    BadInput
+        A joint the robot does not have, one that cannot move, a value that is not a
+        finite number, or one outside the joint's limits (the message gives them).
+    """
+    requested = dict(requested or {})
+    positions: dict[str, float] = {}
+    for name, value in requested.items():
+        joint = model.joints.get(name) or _joint_by_loose_name(model, name)
+        if joint is None:
+            raise BadInput(f"the robot has no joint {name!r}", code="unknown_joint")
+        if joint.type not in MOVABLE_TYPES:
+            raise BadInput(f"joint {joint.name!r} is {joint.type}; only revolute, continuous and "
+                           "prismatic joints take a position", code="bad_joint_position")
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise BadInput(f"the position of joint {joint.name!r} is not a number: {value!r}",
+                           code="bad_joint_position") from None
+        if not math.isfinite(value):
+            raise BadInput(f"the position of joint {joint.name!r} is not finite", code="bad_joint_position")
+        if joint.axis is None:
+            raise BadInput(f"joint {joint.name!r} has no axis in this description, so it cannot be "
+                           "moved; give the robot as URDF or as SRDL from urdf2srdl",
+                           code="bad_joint_position")
+        if joint.lower is not None and not joint.lower - 1e-9 <= value <= joint.upper + 1e-9:
+            raise BadInput(f"joint {joint.name!r} position {value} is outside its limits "
+                           f"[{joint.lower}, {joint.upper}]", code="joint_out_of_limits")
+        positions[joint.name] = value
+    for joint in model.joints.values():
+        if joint.name not in positions and joint.mimic in model.joints:
+            leader = positions.get(joint.mimic, 0.0)
+            positions[joint.name] = joint.mimic_multiplier * leader + joint.mimic_offset
+    return positions
+
+
+def _joint_by_loose_name(model: RobotModel, name: str):
+    """A joint named ``name`` once a literal ``${...}`` prefix (ROS 2 launch text) is dropped."""
+    matches = [joint for joint in model.joints.values()
+               if _NAMESPACE_PREFIX.sub("", joint.name) == name]
+    return matches[0] if len(matches) == 1 else None
+
+
+def motion(axis: np.ndarray, kind: str, q: float) -> np.ndarray:
+    """The 4x4 transform a joint of ``kind`` at position ``q`` adds in its own frame."""
+    matrix = np.eye(4)
+    if q == 0.0 or kind not in MOVABLE_TYPES:
+        return matrix
+    if kind == "prismatic":
+        matrix[:3, 3] = q * axis
+        return matrix
+    # Rodrigues' formula for a rotation by q about the unit vector ``axis``.
+    x, y, z = axis
+    skew = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    matrix[:3, :3] = np.eye(3) + math.sin(q) * skew + (1 - math.cos(q)) * (skew @ skew)
+    return matrix
+
+
+def link_poses(model: RobotModel, positions: Mapping[str, float]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Pose of every link in the root frame, and the joints without a pose.
+
+    Links below a joint the description gives no pose for are left out.
+    """
+    poses = {model.root: np.eye(4)}
+    missing: list[str] = []
+    frontier = [model.root]
+    while frontier:
+        link = frontier.pop()
+        for name in model.child_joints[link]:
+            joint = model.joints[name]
+            if joint.origin is None:
+                missing.append(joint.name)
+                continue
+            poses[joint.child] = poses[link] @ joint.origin @ motion(
+                joint.axis, joint.type, positions.get(joint.name, 0.0))
+            frontier.append(joint.child)
+    return poses, missing
+
+
+def link_pose(model: RobotModel, link: str, positions: Mapping[str, float]) -> np.ndarray:
+    """The pose of ``link`` in the root frame: the product of the transforms from the root.
+
+    Raises
+    ------
+    BadInput
+        A joint on the chain has no pose (the message names it).
+    """
+    pose = np.eye(4)
+    for joint in model.chain(link):
+        if joint.origin is None:
+            raise BadInput(f"joint {joint.name!r} on the chain from {model.root!r} to {link!r} has no "
+                           "pose (no knowrob:orientation matrix and no Proprioception event)",
+                           code="joint_without_pose")
+        pose = pose @ joint.origin @ motion(joint.axis, joint.type, positions.get(joint.name, 0.0))
+    return pose
+
+
+@dataclass(frozen=True)
+class Box:
+    minimum: tuple[float, float, float]
+    maximum: tuple[float, float, float]
+    #: Links whose collision extent is unknown (mesh not found, or no pose).
+    unknown: tuple[str, ...]
+
+
+def bounding_box(model: RobotModel, positions: Mapping[str, float]) -> Box:
+    """The axis-aligned box of all collision geometry in the root frame.
+
+    Each shape's own box is transformed (its 8 corners), which is exact for shapes whose
+    axes stay parallel to the root's and conservative otherwise. A link without known
+    geometry still counts as the point of its frame, so the box always spans the
+    kinematic skeleton; links whose extent is unknown are listed in ``unknown``.
+    """
+    poses, missing = link_poses(model, positions)
+    corners = []
+    points = []
+    unknown = []
+    signs = np.array([[sx, sy, sz] for sx in (0, 1) for sy in (0, 1) for sz in (0, 1)], dtype=float)
+    for name, pose in poses.items():
+        link = model.links[name]
+        known = [shape for shape in link.shapes if shape.box_min is not None]
+        if len(known) < len(link.shapes):
+            unknown.append(name)
+        if not known:
+            points.append(pose[:3, 3])
+        for shape in known:
+            local = shape.box_min + signs * (shape.box_max - shape.box_min)
+            placed = pose @ shape.origin
+            corners.append(local @ placed[:3, :3].T + placed[:3, 3])
+    for joint in missing:
+        unknown.append(model.joints[joint].child)
+    everything = np.vstack(corners + [np.array(points).reshape(-1, 3)])
+    low, high = everything.min(axis=0), everything.max(axis=0)
+    return Box(tuple(float(v) for v in low), tuple(float(v) for v in high), tuple(unknown))
+
+
+@dataclass(frozen=True)
+class LaserChoice:
+    link: str
+    height: float
+    warnings: tuple[str, ...] = ()
+
+
+def laser_candidates(model: RobotModel) -> list[str]:
+    """Links that are, or are named like, laser scanners; the robot's own mounts left out."""
+    named = [name for name, link in model.links.items() if link.is_laser or LASER_NAME.search(name)]
+    candidates = []
+    for name in named:
+        # Not behind a joint that moves it relative to the base (a tilting laser, a hand's
+        # range sensor); a floating or planar joint moves the whole robot and is fine.
+        if any(joint.type in MOVABLE_TYPES for joint in model.chain(name)):
+            continue
+        candidates.append(name)
+    # The sensor frame rather than its mount: drop a candidate another one hangs below,
+    # and one named a mount when a candidate not named so is left.
+    below = {name: {link for joint in model.chain(name) for link in (joint.parent,)} for name in candidates}
+    candidates = [name for name in candidates
+                  if not any(name in below[other] for other in candidates if other != name)]
+    not_mounts = [name for name in candidates if "mount" not in name.lower()]
+    return not_mounts or candidates
+
+
+def choose_base_laser(model: RobotModel, positions: Mapping[str, float]) -> LaserChoice:
+    """The base laser when the request names none (see issue 4's rules).
+
+    Raises
+    ------
+    BadInput
+        No candidate (``no_base_laser``), or several at different heights
+        (``ambiguous_laser``, with each candidate and its height in the message and details).
+    """
+    heights = {}
+    for name in laser_candidates(model):
+        height = float(link_pose(model, name, positions)[2, 3])
+        if height >= FLOOR_FRAME_HEIGHT:
+            heights[name] = height
+    if not heights:
+        raise BadInput(f"the robot {model.name!r} has no base laser: no link is typed or named as a "
+                       "laser scanner (laser, scan, lidar, range, hokuyo, sick) on the fixed part of "
+                       "its body above the floor; name one with --laser / \"laser\"",
+                       code="no_base_laser")
+    names = sorted(heights)
+    if max(heights.values()) - min(heights.values()) <= SAME_HEIGHT:
+        warnings = ()
+        if len(names) > 1:
+            warnings = (f"several laser candidates at {heights[names[0]]:.3f} m "
+                        f"({', '.join(names)}); chose {names[0]!r}, the first by name",)
+        return LaserChoice(names[0], heights[names[0]], warnings)
+    listed = ", ".join(f"{name} at {heights[name]:.3f} m" for name in names)
+    raise BadInput(f"the robot {model.name!r} has several base laser candidates at different "
+                   f"heights ({listed}); name one with --laser / \"laser\"",
+                   code="ambiguous_laser", details={"candidates": {n: heights[n] for n in names}})
+
+
+def find_link(model: RobotModel, name_or_iri: str) -> str:
+    """The link a request names: by URDF name, by IRI, or by name without a ``${...}`` prefix.
+
+    Raises
+    ------
+    BadInput
+        No such link (the message lists the laser candidates).
+    """
+    if name_or_iri in model.links:
+        return name_or_iri
+    for name, link in model.links.items():
+        if link.iri == name_or_iri:
+            return name
+    loose = [name for name in model.links if _NAMESPACE_PREFIX.sub("", name) == name_or_iri]
+    if len(loose) == 1:
+        return loose[0]
+    candidates = ", ".join(laser_candidates(model)) or "none"
+    raise BadInput(f"the robot has no link {name_or_iri!r} (laser candidates: {candidates})",
+                   code="unknown_laser")
