@@ -38,3 +38,78 @@ def serve(data_dir: str | None, host: str, port: int) -> None:
     app = create_app(config)
     click.echo(f"serving {app.extensions['roboearth'].settings.data} on http://{host}:{port}/")
     run_simple(host, port, app, threaded=True)
+
+
+def _package_path(value: str) -> tuple[str, str]:
+    name, sep, folder = value.partition("=")
+    if not sep or not name or not folder:
+        raise click.BadParameter(f"expected NAME=DIR, got {value!r}")
+    return name, folder
+
+
+@main.command("urdf2srdl")
+@click.argument("urdf", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Write the SRDL here (default: standard output).")
+@click.option("--base-iri", help="Namespace of the robot's individuals "
+                                 "(default http://knowrob.org/kb/ROBOT.owl#).")
+@click.option("--package-path", "package_paths", multiple=True, metavar="NAME=DIR",
+              help="Folder of ROS package NAME, for package://NAME/... meshes (repeatable).")
+def urdf2srdl(urdf: str, output: str | None, base_iri: str | None, package_paths: tuple[str, ...]) -> None:
+    """Convert a URDF to SRDL (RDF/XML in KnowRob's vocabulary)."""
+    from pathlib import Path
+
+    from kb.urdf import urdf_to_srdl
+
+    packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
+    path = Path(urdf)
+    srdl, model = urdf_to_srdl(path.read_bytes(), source=path, package_paths=packages, base_iri=base_iri)
+    for warning in model.warnings:
+        click.echo(f"warning: {warning}", err=True)
+    if output:
+        Path(output).write_bytes(srdl)
+    else:
+        click.echo(srdl.decode("utf-8"), nl=False)
+
+
+def _joint_value(value: str) -> tuple[str, float]:
+    name, sep, number = value.partition("=")
+    try:
+        if not sep or not name:
+            raise ValueError
+        return name, float(number)
+    except ValueError:
+        raise click.BadParameter(f"expected NAME=VALUE with a number, got {value!r}") from None
+
+
+@main.command("robot-info")
+@click.argument("description", type=click.Path(exists=True, dir_okay=False))
+@click.option("--laser", help="The base laser's link name or IRI (default: found from the description).")
+@click.option("--joint", "joints", multiple=True, metavar="NAME=VALUE",
+              help="A joint position in radians or metres (repeatable; others are 0).")
+@click.option("--package-path", "package_paths", multiple=True, metavar="NAME=DIR",
+              help="Folder of ROS package NAME, for a URDF's package://NAME/... meshes.")
+@click.option("--json", "as_json", is_flag=True, help="Print DESIGN.md's JSON object.")
+def robot_info_command(description: str, laser: str | None, joints: tuple[str, ...],
+                       package_paths: tuple[str, ...], as_json: bool) -> None:
+    """Base laser and bounding box of a robot described by a URDF or an SRDL file."""
+    import json
+    from pathlib import Path
+
+    from kb.robots import read_robot_description, robot_info
+
+    path = Path(description)
+    packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
+    model = read_robot_description(path.read_bytes(), path.name, source=path, package_paths=packages)
+    info = robot_info(model, laser=laser, joint_positions=dict(map(_joint_value, joints)))
+    for warning in info.warnings:
+        click.echo(f"warning: {warning}", err=True)
+    if as_json:
+        click.echo(json.dumps(info.to_json()))
+        return
+    low, high = info.bounding_box_min, info.bounding_box_max
+    click.echo(f"robot         {info.robot}")
+    click.echo(f"base laser    {info.laser.link} ({info.laser.iri})")
+    click.echo(f"laser height  {info.laser.height:.3f} m")
+    click.echo("bounding box  x [{:.3f}, {:.3f}]  y [{:.3f}, {:.3f}]  z [{:.3f}, {:.3f}] m".format(
+        low[0], high[0], low[1], high[1], low[2], high[2]))
