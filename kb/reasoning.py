@@ -15,7 +15,7 @@ from collections.abc import Iterable
 from functools import lru_cache
 from importlib import resources
 
-from rdflib import BNode, Graph, URIRef
+from rdflib import BNode, Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS
 
 from kb.store import Triple, parse_rdf
@@ -46,7 +46,10 @@ def closure(triples: Iterable[Triple], *, reasoner: str = "reasonable") -> list[
     The inferred triples that are not already asserted, filtered by :func:`useful_inferences`.
     """
     asserted = list(triples)
-    data = asserted + list(srdl_axioms())
+    # The axioms say nothing about values (no datatype property has a domain, range or
+    # restriction), so literal-valued triples can derive nothing useful: leaving them out
+    # halves the reasoner's work and is where owlrl's literal faults come from.
+    data = [t for t in asserted if not isinstance(t[2], Literal)] + list(srdl_axioms())
     if reasoner == "reasonable":
         import reasonable
 

@@ -304,10 +304,19 @@ def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Tri
     BadInput
         The document does not parse (``code="bad_rdf"``, with the parser's message).
     """
+    # The same IRIs recur thousands of times in a robot; convert each distinct term once
+    # (rdflib validates every new URIRef, which dominates the parse time otherwise).
+    terms: dict = {}
+
+    def convert(term):
+        found = terms.get(term)
+        if found is None:
+            found = terms[term] = _term_from_ox(term)
+        return found
+
     try:
         quads = ox.parse(data, format=_PARSE_FORMATS[format], base_iri=base_iri)
-        return [(_term_from_ox(q.subject), _term_from_ox(q.predicate), _term_from_ox(q.object))
-                for q in quads]
+        return [(convert(q.subject), convert(q.predicate), convert(q.object)) for q in quads]
     except SyntaxError as error:
         raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
     except ValueError as error:
