@@ -187,9 +187,9 @@ def laser_candidates(model: RobotModel) -> list[str]:
         candidates.append(name)
     # The sensor frame rather than its mount: drop a candidate another one hangs below,
     # and one named a mount when a candidate not named so is left.
-    below = {name: {link for joint in model.chain(name) for link in (joint.parent,)} for name in candidates}
+    ancestors = {name: {joint.parent for joint in model.chain(name)} for name in candidates}
     candidates = [name for name in candidates
-                  if not any(name in below[other] for other in candidates if other != name)]
+                  if not any(name in ancestors[other] for other in candidates if other != name)]
     not_mounts = [name for name in candidates if "mount" not in name.lower()]
     return not_mounts or candidates
 
@@ -204,10 +204,17 @@ def choose_base_laser(model: RobotModel, positions: Mapping[str, float]) -> Lase
         (``ambiguous_laser``, with each candidate and its height in the message and details).
     """
     heights = {}
+    unplaced: list[BadInput] = []
     for name in laser_candidates(model):
-        height = float(link_pose(model, name, positions)[2, 3])
+        try:
+            height = float(link_pose(model, name, positions)[2, 3])
+        except BadInput as error:  # a joint on its chain has no pose
+            unplaced.append(error)
+            continue
         if height >= FLOOR_FRAME_HEIGHT:
             heights[name] = height
+    if not heights and unplaced:
+        raise unplaced[0]
     if not heights:
         raise BadInput(f"the robot {model.name!r} has no base laser: no link is typed or named as a "
                        "laser scanner (laser, scan, lidar, range, hokuyo, sick) on the fixed part of "

@@ -39,7 +39,7 @@ from kb.vocab import RE
 
 __all__ = ["LaserInfo", "RobotInfo", "RobotModel", "description_format", "read_robot_description",
            "robot_info", "register_robot", "load_robot_model", "derive_robot_facts",
-           "kinematic_chain", "inferred_graph"]
+           "kinematic_chain", "inferred_graph", "stored_robot_info"]
 
 
 @dataclass(frozen=True)
@@ -233,6 +233,26 @@ def load_robot_model(knowledge_base: KnowledgeBase, uid: str) -> RobotModel:
         raise NotFound(f"no robot is registered under {uid!r}")
     return model_from_srdl([(row["s"], row["p"], row["o"]) for row in rows
                             if row["s"] != URIRef(record)])
+
+
+def stored_robot_info(knowledge_base: KnowledgeBase, uid: str) -> RobotInfo:
+    """A registered robot's derived facts (all joints at 0), read from the store: no parsing,
+    no reasoning; for requests without joint positions.
+
+    Raises
+    ------
+    NotFound
+        No robot is registered under ``uid`` (or its inferred graph is missing).
+    """
+    record = URIRef(knowledge_base.iri("robots", uid))
+    rows = knowledge_base.run("robot-facts", robot=record)
+    if not len(rows):
+        raise NotFound(f"no robot is registered under {uid!r}")
+    row = rows.rows[0]
+    name = str(row.get("laserName", "")) or re.split(r"[#/]", str(row["laser"]))[-1]
+    return RobotInfo(str(row["individual"]), LaserInfo(name, str(row["laser"]), float(row["laserHeight"])),
+                     tuple(float(row[k]) for k in ("minX", "minY", "minZ")),
+                     tuple(float(row[k]) for k in ("maxX", "maxY", "maxZ")), [])
 
 
 def derive_robot_facts(knowledge_base: KnowledgeBase, uid: str, *, laser: str | None = None) -> RobotInfo:

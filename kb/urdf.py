@@ -39,6 +39,7 @@ JOINT_CLASSES = {
 }
 #: Gazebo sensor types that are laser scanners (``<gazebo reference=...><sensor type=...>``).
 _LASER_SENSOR_TYPES = {"ray", "gpu_ray", "lidar", "gpu_lidar"}
+_LASER_NAME = re.compile(r"laser|lidar|hokuyo|sick|scan", re.IGNORECASE)
 MATRIX_ENTRIES = tuple(KNOWROB[f"m{row}{col}"] for row in range(4) for col in range(4))
 
 
@@ -92,6 +93,11 @@ def read_urdf(data: bytes, *, source: Path | None = None,
                 link.shapes.append(shape)
         links[link_name] = link
 
+    # Typed as laser scanners: links named as one (not a mount, not an IR "range" sensor)
+    # and links carrying a Gazebo ray sensor.
+    for link in links.values():
+        if _LASER_NAME.search(link.name) and "mount" not in link.name.lower():
+            link.is_laser = True
     for gazebo in root.findall("gazebo"):
         reference = gazebo.get("reference")
         if reference in links and any(sensor.get("type") in _LASER_SENSOR_TYPES

@@ -9,7 +9,7 @@ from rdflib import URIRef
 from kb.errors import BadInput, NotFound, PayloadTooLarge
 from kb.kinematics import link_pose
 from kb.robots import (derive_robot_facts, inferred_graph, kinematic_chain, load_robot_model,
-                       read_robot_description, register_robot, robot_info)
+                       read_robot_description, register_robot, robot_info, stored_robot_info)
 from kb.settings import Settings
 from kb.knowledge import KnowledgeBase
 from kb.urdf import read_mesh_extent, read_urdf, urdf_to_srdl
@@ -146,6 +146,9 @@ def test_register_real_pr2_and_reload(knowledge_base):
     model = load_robot_model(knowledge_base, "pr2")
     assert robot_info(model).to_json() == info.to_json()
     assert derive_robot_facts(knowledge_base, "pr2").to_json() == info.to_json()
+    assert stored_robot_info(knowledge_base, "pr2").to_json() == info.to_json()
+    with pytest.raises(NotFound):
+        stored_robot_info(knowledge_base, "nobody")
 
 
 def test_a_stored_urdf_robot_keeps_its_joints_and_limits(knowledge_base):
