@@ -19,8 +19,9 @@ import numpy as np
 from kb.errors import BadInput
 from kb.robot_model import MOVABLE_TYPES, RobotModel
 
-#: Link names that say "laser scanner" (matched case-insensitively, anywhere in the name).
-LASER_NAME = re.compile(r"laser|scan|lidar|range|hokuyo|sick", re.IGNORECASE)
+#: Link names that say "laser scanner" (case-insensitive). The short words "range" and
+#: "sick" must start a word, so that "orange_link" or "arrangement" do not count.
+LASER_NAME = re.compile(r"laser|scan|lidar|hokuyo|(?<![a-z])range|(?<![a-z])sick", re.IGNORECASE)
 #: Below this height (m) a candidate is a virtual frame on the floor, not a sensor.
 FLOOR_FRAME_HEIGHT = 0.02
 #: Candidates closer in height than this (m) are the same laser for map purposes.

@@ -336,9 +336,7 @@ def _shapes(index, node, link: str, warnings: list[str]) -> list[Shape]:
             if box is not None:
                 shape.box_min, shape.box_max = box
                 shape.size = size
-            else:
-                warnings.append(f"link {link!r}: {kind} {shape.mesh or ''} has an unknown extent; "
-                                "it is left out of the bounding box")
+            # else: an unknown extent, which robot_info reports once for all such links
         shapes.append(shape)
     if shapes:
         return shapes
@@ -350,9 +348,8 @@ def _shapes(index, node, link: str, warnings: list[str]) -> list[Shape]:
             shapes.append(shape)
     meshes = index[SRDL2_COMP.mesh_filename].get(node, []) or index[KNOWROB.pathToCadModel].get(node, [])
     if meshes and not shapes:
+        # KnowRob gives no mesh extents: unknown, reported once by robot_info.
         shapes.append(Shape("mesh", np.eye(4), mesh=str(meshes[0])))
-        warnings.append(f"link {link!r}: mesh {meshes[0]} has an unknown extent; the bounding box "
-                        "counts only the link's frame")
     return shapes
 
 

@@ -75,10 +75,15 @@ def read_urdf(data: bytes, *, source: Path | None = None,
                        code="xml_entities_refused") from None
     except SafeElementTree.ParseError as error:
         raise BadInput(f"the URDF is not well-formed XML: {error}", code="bad_urdf") from None
+    # A URDF in an XML namespace (some exporters write one) reads like one without.
+    for element in root.iter():
+        if isinstance(element.tag, str) and element.tag.startswith("{"):
+            element.tag = element.tag.split("}", 1)[1]
     if root.tag != "robot":
         raise BadInput(f"a URDF's root element is <robot>, not <{root.tag}>", code="bad_urdf")
     name = root.get("name") or "robot"
     warnings: list[str] = []
+    unreadable: list[str] = []
 
     links: dict[str, Link] = {}
     for element in root.findall("link"):
@@ -88,7 +93,7 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         link = Link(link_name)
         for index, collision in enumerate(element.findall("collision")):
             shape = _read_shape(collision, f"collision {index} of link {link_name!r}", source,
-                                package_paths or {}, warnings)
+                                package_paths or {}, unreadable)
             if shape is not None:
                 link.shapes.append(shape)
         links[link_name] = link
@@ -104,6 +109,11 @@ def read_urdf(data: bytes, *, source: Path | None = None,
                                       for sensor in gazebo.iter("sensor")):
             links[reference].is_laser = True
 
+    if unreadable:
+        listed = ", ".join(unreadable[:5]) + (", ..." if len(unreadable) > 5 else "")
+        warnings.append(f"{len(unreadable)} collision mesh(es) could not be found or read ({listed}); "
+                        "their extent is unknown and left out of the bounding box"
+                        + ("" if source is not None else " (an upload's meshes are never looked for)"))
     joints: dict[str, Joint] = {}
     # Only <robot>'s own <joint> children: <transmission> elements nest <joint name=...>
     # references (and old PR2 files nest whole "screw" joints there).
@@ -270,7 +280,7 @@ def _read_joint(element) -> Joint:
 
 
 def _read_shape(collision, where: str, source: Path | None, package_paths: Mapping[str, Path],
-                warnings: list[str]) -> Shape | None:
+                unreadable: list[str]) -> Shape | None:
     geometry = collision.find("geometry")
     if geometry is None or len(geometry) == 0:
         raise BadInput(f"{where} has no <geometry>", code="bad_urdf")
@@ -291,9 +301,7 @@ def _read_shape(collision, where: str, source: Path | None, package_paths: Mappi
         path = find_mesh(filename, source, package_paths)
         extent = read_mesh_extent(path) if path is not None else None
         if extent is None:
-            warnings.append(f"{where}: mesh {filename} "
-                            + ("could not be found" if path is None else "could not be read")
-                            + "; its extent is unknown and left out of the bounding box")
+            unreadable.append(filename)
         else:
             low, high = extent[0] * scale, extent[1] * scale
             shape.box_min, shape.box_max = np.minimum(low, high), np.maximum(low, high)

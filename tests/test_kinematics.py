@@ -125,3 +125,8 @@ def test_no_laser_is_a_clear_error():
     model = _robot()
     with pytest.raises(BadInput, match="has no base laser"):
         choose_base_laser(model, {})
+
+
+def test_words_that_merely_contain_range_are_not_lasers():
+    model = _robot(("orange_link", 0.2), ("range_finder", 0.3))
+    assert laser_candidates(model) == ["range_finder"]

@@ -163,3 +163,8 @@ def test_names_with_a_namespace_prefix_become_valid_iris():
     srdl, model = urdf_to_srdl(data)
     assert "%24%7Bnamespace%7D" in model.links["${namespace}base_scan"].iri
     list(pyoxigraph.parse(srdl, format=pyoxigraph.RdfFormat.RDF_XML))
+
+
+def test_urdf_in_an_xml_namespace_reads_like_one_without():
+    data = MOBILE.replace(b'<robot name="mobile">', b'<robot name="mobile" xmlns="http://www.ros.org">')
+    assert read_urdf(data).links.keys() == read_urdf(MOBILE).links.keys()
