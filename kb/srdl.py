@@ -136,11 +136,27 @@ def _read_entities(subset: str) -> dict[str, str]:
     return entities
 
 
+_ENCODING = re.compile(rb"""^<\?xml[^>]*?encoding\s*=\s*["']([A-Za-z0-9._-]+)["']""")
+
+
 def _decode(data: bytes) -> str:
+    """The document as text, decoded as its XML declaration says (UTF-8 by default).
+
+    The result is re-encoded as UTF-8, so the declaration is rewritten to say so.
+    """
+    data = data.removeprefix(b"\xef\xbb\xbf")
+    declared = _ENCODING.match(data)
+    encoding = declared.group(1).decode("ascii") if declared else "utf-8"
     try:
-        return data.decode("utf-8-sig")
+        text = data.decode(encoding)
+    except LookupError:
+        raise BadInput(f"the document declares the unknown encoding {encoding!r}", code="bad_rdf") from None
     except UnicodeDecodeError as error:
-        raise BadInput(f"the document is not UTF-8 text: {error}", code="bad_rdf") from None
+        raise BadInput(f"the document is not valid {encoding} text: {error}", code="bad_rdf") from None
+    if declared:
+        start, end = declared.span(1)
+        text = text[:start] + "UTF-8" + text[end:]
+    return text
 
 
 def normalise_iris(text: bytes) -> bytes:

@@ -204,3 +204,10 @@ def test_rdf_without_a_robot_is_bad_input():
 def test_link_pose_uses_the_tree_not_the_file_order():
     model = read_robot_description(srdl())
     assert link_pose(model, "base_link", {})[2, 3] == pytest.approx(0.1)
+
+
+def test_declared_latin1_encoding_is_honoured():
+    data = srdl().replace(b'<?xml version="1.0"?>', b'<?xml version="1.0" encoding="ISO-8859-1"?>')
+    data = data.replace(b"<srdl2-comp:urdfName>base_link<", "<srdl2-comp:urdfName>base_link_é<".encode("latin-1"))
+    model = read_robot_description(data)
+    assert "base_link_é" in model.links
