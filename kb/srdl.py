@@ -223,8 +223,7 @@ def model_from_srdl(triples: list, *, warnings: list[str] | None = None) -> Robo
                    for node, classes in types.items()
                    if any(c in JOINT_TYPES_BY_CLASS or c == SRDL2_COMP.UrdfJoint for c in classes)}
     link_nodes = {node for node, classes in types.items() if SRDL2_COMP.UrdfLink in classes}
-    for link, joints in index[SRDL2_COMP.succeedingJoint].items():
-        link_nodes.add(link)
+    link_nodes.update(index[SRDL2_COMP.succeedingJoint])
     for joint in joint_nodes:
         link_nodes.update(index[SRDL2_COMP.succeedingLink].get(joint, ()))
     if not joint_nodes and not link_nodes:
