@@ -232,3 +232,9 @@ def test_to_json_is_designs_object():
         "bounding_box": {"min": list(info.bounding_box_min), "max": list(info.bounding_box_max)},
     }
     assert URIRef(info.robot) and info.laser.iri.endswith("mobile_base_laser_link")
+
+
+def test_knowrob_srdl_without_axes_cannot_move_joints():
+    model = _read("srdl/knowrob_indigo/PR2.owl")
+    with pytest.raises(BadInput, match="has no axis in this description"):
+        robot_info(model, joint_positions={"torso_lift_joint": 0.1})
