@@ -296,3 +296,40 @@ def _term_from_ox(term) -> Term:
             return Literal(term.value)
         return Literal(term.value, datatype=URIRef(term.datatype.value))
     raise TypeError(f"unsupported term from the store: {term!r}")
+
+
+# -- parsing (pyoxigraph's parsers are ~40x faster than rdflib's on KnowRob files) ---------
+
+_PARSE_FORMATS = {"xml": ox.RdfFormat.RDF_XML, "turtle": ox.RdfFormat.TURTLE,
+                  "ntriples": ox.RdfFormat.N_TRIPLES}
+
+
+def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Triple]:
+    """Parse an RDF document into triples of rdflib terms (named graphs are merged).
+
+    ``format`` is ``xml`` (RDF/XML), ``turtle`` or ``ntriples``. The caller makes
+    untrusted RDF/XML safe first (no DTD: see :mod:`kb.srdl`); this parser never
+    fetches anything.
+
+    Raises
+    ------
+    BadInput
+        The document does not parse (``code="bad_rdf"``, with the parser's message).
+    """
+    # The same IRIs recur thousands of times in a robot; convert each distinct term once
+    # (rdflib validates every new URIRef, which dominates the parse time otherwise).
+    terms: dict = {}
+
+    def convert(term):
+        found = terms.get(term)
+        if found is None:
+            found = terms[term] = _term_from_ox(term)
+        return found
+
+    try:
+        quads = ox.parse(data, format=_PARSE_FORMATS[format], base_iri=base_iri)
+        return [(convert(q.subject), convert(q.predicate), convert(q.object)) for q in quads]
+    except SyntaxError as error:
+        raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
+    except ValueError as error:
+        raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
