@@ -43,7 +43,6 @@ def stocked(folder: Path) -> KnowledgeBase:
     knowledge_base = KnowledgeBase(Settings.load({"data": str(folder)}, environ={}))
     register_environment(knowledge_base, "geb079", octomap=(SHARED / "octomaps/geb079.bt").read_bytes())
     register_robot(knowledge_base, "pr2", (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes(), "PR2.owl")
-    knowledge_base.changed()
     return knowledge_base
 
 

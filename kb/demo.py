@@ -105,6 +105,5 @@ def seed_demo(knowledge_base: KnowledgeBase) -> list[str]:
         added.append(f"environment {DEMO_ENVIRONMENT}")
     if not robot_exists(knowledge_base, DEMO_ROBOT):
         register_robot(knowledge_base, DEMO_ROBOT, DEMO_URDF.encode("utf-8"), "demo_rover.urdf")
-        knowledge_base.changed()
         added.append(f"robot {DEMO_ROBOT}")
     return added

@@ -10,6 +10,7 @@ and the environment graph and its revision's graph are committed in one transact
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable
 
 from rdflib import Graph, Literal, URIRef
@@ -22,7 +23,8 @@ from kb.grid import read_map_server, to_pgm, to_png, to_yaml
 from kb.maps import (content_map_id, double, file_triples, integer, map_header, now_literal,
                      read_map, store_file)
 from kb.octomap import OctoMap, read_octomap
-from kb.rdfio import parse_rdf_document
+from kb.robots import description_format
+from kb.srdl import parse_srdl
 from kb.store import Triple
 from kb.vocab import KNOWROB, RE, ROBOEARTH
 
@@ -48,6 +50,24 @@ def check_floor_height(value: object) -> float:
         raise BadInput(f"floor_height must be a finite number of metres, got {value!r}",
                        code="bad_floor_height")
     return height
+
+
+def read_rdf_document(knowledge_base: KnowledgeBase, data: bytes, name: str | None) -> list[Triple]:
+    """The triples of an uploaded RDF/XML or Turtle document, read as safely as an SRDL
+    (no external entity, no entity bomb) and with KnowRob's IRIs normalised.
+
+    Raises
+    ------
+    BadInput
+        It is not RDF (a URDF, say) or does not parse.
+    """
+    kind = description_format(data)
+    if kind == "urdf":
+        raise BadInput(f"{name or 'the file'} is a URDF, not an RDF document", code="bad_description")
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", (name or "description").rsplit("/", 1)[-1].split(".")[0])
+    triples, _ = parse_srdl(data, kind, base_iri=f"{knowledge_base.settings.base_iri}documents/{stem}",
+                            max_bytes=knowledge_base.settings.max_upload_bytes)
+    return triples
 
 
 def environment_exists(knowledge_base: KnowledgeBase, uid: str) -> bool:
@@ -79,7 +99,7 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     described = None
     if description is not None:
         check_size(knowledge_base, description, "description")
-        described = parse_rdf_document(description, description_name)
+        described = read_rdf_document(knowledge_base, description, description_name)
     if environment_exists(knowledge_base, uid):
         raise Conflict(f"environment {uid!r} exists already; add a new OctoMap with "
                        f"POST /api/environments/{uid}/octomaps", code="environment_exists")
@@ -101,7 +121,6 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
         triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
         graphs[str(revision)] = revision_triples
     knowledge_base.store.replace_graphs(graphs)
-    knowledge_base.changed()
     return environment_record(knowledge_base, uid)
 
 
@@ -120,7 +139,6 @@ def add_octomap_revision(knowledge_base: KnowledgeBase, uid: str, octomap: bytes
     triples = [t for t in current if not (t[0] == environment and t[1] == RE.currentOctoMap)]
     triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
     knowledge_base.store.replace_graphs({str(environment): _unique(triples), str(revision): revision_triples})
-    knowledge_base.changed()
     return environment_record(knowledge_base, uid)
 
 
@@ -240,7 +258,7 @@ def attach_semantic_map(knowledge_base: KnowledgeBase, uid: str, data: bytes,
     """
     facts = environment_facts(knowledge_base, uid)
     check_size(knowledge_base, data, "semantic map")
-    triples = parse_rdf_document(data, name)
+    triples = read_rdf_document(knowledge_base, data, name)
     individuals = sorted({str(s) for s, p, o in triples
                           if p == RDF.type and o == KNOWROB.SemanticEnvironmentMap})
     if not individuals:
@@ -254,7 +272,6 @@ def attach_semantic_map(knowledge_base: KnowledgeBase, uid: str, data: bytes,
     ] + [(iri, RE.describes, URIRef(individual)) for individual in individuals]
     graph += file_triples(iri, stored) + list(triples)
     knowledge_base.store.replace_graph(str(iri), _unique(graph))
-    knowledge_base.changed()
     return read_map(knowledge_base, map_id).to_json(knowledge_base)
 
 
@@ -295,7 +312,6 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
     for stored in files:
         graph += file_triples(iri, stored)
     knowledge_base.store.replace_graph(str(iri), graph)
-    knowledge_base.changed()
     return read_map(knowledge_base, map_id).to_json(knowledge_base)
 
 

@@ -3,7 +3,6 @@ the named queries. The command line, the API and the web pages all call it."""
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Sequence
 from functools import cached_property
 from pathlib import Path
@@ -48,8 +47,6 @@ class KnowledgeBase:
         self.blobs = BlobStore(data / "blobs")
         self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
-        self._generation = 0
-        self._generation_lock = threading.Lock()
 
     @cached_property
     def service(self):
@@ -58,21 +55,14 @@ class KnowledgeBase:
 
         return MapService(self)
 
-    # -- change tracking ----------------------------------------------------------------
-
     @property
     def generation(self) -> int:
-        """A number that grows with every write through this knowledge base.
+        """A number that grows with every write to the store.
 
-        Caches of derived answers key on it, so a write makes them stale at once.
+        Caches of derived answers key on it, so any write makes them stale at once.
         (pyoxigraph's on-disk store admits one process, so every write passes here.)
         """
-        return self._generation
-
-    def changed(self) -> None:
-        """Record that something stored has changed."""
-        with self._generation_lock:
-            self._generation += 1
+        return self.store.generation
 
     # -- IRIs -------------------------------------------------------------------------
 

@@ -10,10 +10,9 @@ content). :func:`register_robot` stores, under the robot's record IRI
   facts: ``re:baseLaser``, ``re:laserHeight``, ``re:rootLink``, ``re:boundingBox``, with
   PROV-O provenance. Heights are metres above the root link's frame, all joints at 0.
 
-The description graph is written first, then the inferred graph: a crash in between leaves
-a description whose inferences :func:`derive_robot_facts` can regenerate, never inferences
-without the description they came from. Everything is computed before the first write,
-so a bad input stores nothing.
+Both graphs are written in one transaction, after everything has been computed, so a
+bad input stores nothing and a robot is never seen without its inferences.
+:func:`derive_robot_facts` regenerates the inferences from a stored description.
 """
 
 from __future__ import annotations
@@ -29,7 +28,8 @@ from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 from kb import kinematics
 from kb.errors import BadInput, NotFound, PayloadTooLarge
-from kb.knowledge import KnowledgeBase, check_uid
+from kb.identifiers import check_uid
+from kb.knowledge import KnowledgeBase
 from kb.reasoning import closure
 from kb.robot_model import RobotModel
 from kb.settings import Settings
@@ -39,7 +39,8 @@ from kb.vocab import RE
 
 __all__ = ["LaserInfo", "RobotInfo", "RobotModel", "description_format", "read_robot_description",
            "robot_info", "register_robot", "load_robot_model", "derive_robot_facts",
-           "kinematic_chain", "inferred_graph", "stored_robot_info"]
+           "kinematic_chain", "inferred_graph", "stored_robot_info", "robot_exists", "list_robots",
+           "robot_record"]
 
 
 @dataclass(frozen=True)
@@ -213,8 +214,8 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     info = robot_info(model, laser=laser)
     description = model.srdl + _record_triples(record, uid, model)
     inferred = closure(model.srdl) + _derived_triples(record, model, info)
-    knowledge_base.store.replace_graph(record, description)
-    knowledge_base.store.replace_graph(inferred_graph(record), inferred)
+    # One transaction: a robot is never seen without its inferences, nor with old ones.
+    knowledge_base.store.replace_graphs({record: description, inferred_graph(record): inferred})
     return info
 
 
@@ -324,3 +325,47 @@ def _derived_triples(record: str, model: RobotModel, info: RobotInfo) -> list:
 
 def _double(value: float) -> Literal:
     return Literal(repr(float(value)), datatype=XSD.double)
+
+
+# -- reading robots back (one data function for the API and the pages) -----------------
+
+def robot_exists(knowledge_base: KnowledgeBase, uid: str) -> bool:
+    return len(knowledge_base.run("robots", robot=URIRef(knowledge_base.iri("robots", uid)))) > 0
+
+
+def list_robots(knowledge_base: KnowledgeBase) -> list[dict]:
+    """Every registered robot: uid, IRI, label and base laser height (metres), by uid."""
+    return [{"uid": str(row["uid"]), "iri": str(row["robot"]), "label": str(row.get("label", row["uid"])),
+             "laser_height": float(row["laserHeight"]) if "laserHeight" in row else None}
+            for row in knowledge_base.run("robots")]
+
+
+def robot_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
+    """Everything a robot page or ``GET /api/robots/{uid}`` shows: the derived base laser and
+    bounding box, the kinematic chain from the root to the laser with each joint's
+    transform (parent link frame to child link frame, 4x4), and the maps served.
+
+    Raises
+    ------
+    NotFound
+        No robot is registered under ``uid``.
+    """
+    from kb.maps import read_map
+
+    check_uid(uid, "robot uid")
+    listed = knowledge_base.run("robots", robot=URIRef(knowledge_base.iri("robots", uid)))
+    if not len(listed):
+        raise NotFound(f"no robot is registered under {uid!r}")
+    info = stored_robot_info(knowledge_base, uid)
+    model = load_robot_model(knowledge_base, uid)
+    chain = []
+    for step in kinematic_chain(knowledge_base, uid):
+        joint = model.joints.get(step["jointName"])
+        chain.append({"joint": step["jointName"], "iri": step["joint"],
+                      "type": joint.type if joint else "",
+                      "parent": joint.parent if joint else "", "child": joint.child if joint else "",
+                      "transform": joint.origin.tolist() if joint is not None and joint.origin is not None else None})
+    maps = [read_map(knowledge_base, knowledge_base.uid_of(str(row["map"]), "maps")).to_json(knowledge_base)
+            for row in knowledge_base.run("robot-maps", robot=URIRef(knowledge_base.iri("robots", uid)))]
+    return {"uid": uid, "iri": knowledge_base.iri("robots", uid), "label": str(listed.rows[0].get("label", uid)),
+            **info.to_json(), "chain": chain, "warnings": list(model.warnings), "maps": maps}

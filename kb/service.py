@@ -32,7 +32,8 @@ from kb.knowledge import KnowledgeBase
 from kb.maps import (MapRecord, double, file_triples, generated_map_id, integer, map_header,
                      now_literal, read_map, software_agent, store_file)
 from kb.octomap import OctoMap, read_octomap
-from kb.robots import RobotInfo, load_robot_model, register_robot, robot_info
+from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists, robot_info,
+                       stored_robot_info)
 from kb.vocab import RE, ROBOEARTH
 
 #: Kinds of map the service makes itself, in the order an answer lists them.
@@ -132,6 +133,8 @@ class MapService:
         cached = self._cached(key)
         if cached is not None:
             return cached
+        # Read before answering: a write while this answer is made leaves it uncached.
+        generation = self.kb.generation
 
         facts = environment_facts(self.kb, environment)
         if facts["octomap"] is None:
@@ -157,7 +160,7 @@ class MapService:
         reused = copy.deepcopy(answer)
         for entry in reused["maps"]:
             entry["generated"] = False
-        self._answers[key] = (self.kb.generation, reused)
+        self._answers[key] = (generation, reused)
         return answer
 
     def _cached(self, key: tuple) -> dict | None:
@@ -199,22 +202,18 @@ class MapService:
             return request.robot
         data = request.srdl.encode("utf-8")
         uid = request.robot or "srdl-" + hashlib.sha256(data).hexdigest()[:16]
-        if self._robot_exists(uid):
+        if robot_exists(self.kb, uid):
             if request.robot is not None:
                 raise Conflict(f"robot {uid!r} exists already; name it without srdl, or choose another uid",
                                code="robot_exists")
             return uid
         register_robot(self.kb, uid, data, None)
-        self.kb.changed()
         return uid
-
-    def _robot_exists(self, uid: str) -> bool:
-        return len(self.kb.run("robots", robot=URIRef(self.kb.iri("robots", uid)))) > 0
 
     def robot_shape(self, robot: str, request: MapRequest) -> RobotInfo:
         """The robot's laser and bounding box at the requested joint positions."""
-        if not self._robot_exists(robot):
-            raise NotFound(f"no robot {robot!r}")
+        if request.laser is None and not request.joint_positions:
+            return stored_robot_info(self.kb, robot)  # the facts derived at registration
         model = load_robot_model(self.kb, robot)
         return robot_info(model, laser=request.laser, joint_positions=dict(request.joint_positions))
 
@@ -256,11 +255,9 @@ class MapService:
                 record = read_map(self.kb, found[0])
                 if robot_iri not in record.robots:
                     self.kb.store.add_to_graph(record.iri, [(URIRef(record.iri), RE.servedRobot, URIRef(robot_iri))])
-                    self.kb.changed()
                     record.robots = sorted(record.robots + [robot_iri])
                 return record, False
             self._make(planned, facts, octomap_record, robot_iri)
-            self.kb.changed()
             return read_map(self.kb, planned.map_id), True
 
     def _lock_for(self, map_id: str) -> threading.Lock:

@@ -12,6 +12,7 @@ Terms crossing the interface are rdflib's (:class:`~rdflib.URIRef`,
 
 from __future__ import annotations
 
+import itertools
 import re
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -78,6 +79,10 @@ class GraphStore(Protocol):
     def graph_names(self) -> list[str]:
         """The IRIs of all named graphs."""
 
+    @property
+    def generation(self) -> int:
+        """A count of the writes made through this object (caches key on it)."""
+
     def close(self) -> None:
         """Release the store; it must not be used afterwards."""
 
@@ -114,6 +119,8 @@ class OxigraphStore:
 
     def __init__(self, path: str | Path | None = None) -> None:
         self.path = None if path is None else Path(path)
+        self._writes = itertools.count(1)
+        self.generation = 0
         if self.path is None:
             self._store = ox.Store()
         else:
@@ -129,7 +136,10 @@ class OxigraphStore:
     def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
         target = _named_node(graph)
         quads = [ox.Quad(*_triple_to_ox(triple), target) for triple in triples]
-        self._store.extend(quads)
+        try:
+            self._store.extend(quads)
+        finally:
+            self._wrote()
 
     def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
         self.replace_graphs({graph: triples})
@@ -147,17 +157,29 @@ class OxigraphStore:
             blocks.append(f"GRAPH {target} {{\n{data}}}\n")
         if drops:
             # One INSERT DATA block, so a blank node shared by two graphs stays one node.
-            self._store.update("".join(drops) + "INSERT DATA {\n" + "".join(blocks) + "}")
+            try:
+                self._store.update("".join(drops) + "INSERT DATA {\n" + "".join(blocks) + "}")
+            finally:
+                self._wrote()
 
     def drop_graph(self, graph: str) -> None:
         target = _named_node(graph)
-        self._store.update(f"DROP SILENT GRAPH {target}")
+        try:
+            self._store.update(f"DROP SILENT GRAPH {target}")
+        finally:
+            self._wrote()
 
     def update(self, text: str) -> None:
         try:
             self._store.update(text)
         except SyntaxError as error:
             raise BadInput(f"SPARQL Update syntax error: {error}", code="sparql_syntax") from None
+        finally:
+            self._wrote()
+
+    def _wrote(self) -> None:
+        # itertools.count is atomic under the GIL: concurrent writers never share a number.
+        self.generation = next(self._writes)
 
     # -- reads ----------------------------------------------------------------------
 

@@ -127,7 +127,6 @@ def create_robot():
     description, name = _upload("description")
     uid = request.form.get("uid", "")
     register_robot(current_kb(), uid, description, name)
-    current_kb().changed()
     response = jsonify(robot_record(current_kb(), uid))
     response.status_code = 201
     response.headers["Location"] = url_for("api.robot", uid=uid)

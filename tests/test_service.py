@@ -27,7 +27,6 @@ def room_bt() -> bytes:
 def stocked(knowledge_base, room_bt):
     register_environment(knowledge_base, "room", octomap=room_bt, label="Room", floor_height=0.0)
     register_robot(knowledge_base, "rover", DEMO_URDF.encode(), "rover.urdf")
-    knowledge_base.changed()
     return knowledge_base
 
 
@@ -87,7 +86,6 @@ def test_the_navigation_map_shows_the_table_top_the_laser_cannot_see(stocked):
 
 def test_a_robot_whose_laser_is_in_the_same_voxel_layer_gets_the_same_localization_map(stocked):
     register_robot(stocked, "low", mobile_robot_urdf("low", 0.27, 1.0), "low.urdf")
-    stocked.changed()
     first = by_kind(ask(stocked, environment="room", robot="rover"))      # laser 0.25 m: layer 5
     second = by_kind(ask(stocked, environment="room", robot="low"))       # laser 0.27 m: layer 5
     assert second["localization"]["id"] == first["localization"]["id"]
