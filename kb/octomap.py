@@ -1,0 +1,744 @@
+"""OctoMap files in and out: ``.bt`` and ``.ot`` decoded into a flat table of leaves.
+
+An OctoMap is an octree over a cube of 2**16 voxels a side. This module never builds
+the tree: it walks the file's node stream once (a compiled kernel, the walk is
+inherently sequential) and keeps only the leaves, as numpy arrays.
+
+Axis convention, used by every function here and in :mod:`kb.grid`: a *voxel index*
+``i`` along x, y or z is octomap's key minus 32768, and spans ``[i * res, (i + 1) * res)``
+metres. A leaf at depth ``d`` (0 = root, 16 = one voxel) is an aligned cube of
+``2**(16 - d)`` voxels a side; :attr:`OctoMap.origin` holds the voxel index of its
+lower corner and :attr:`OctoMap.size` that edge length in voxels.
+
+Formats read, all by content (never by file name), following octomap 1.9's readers:
+
+- ``.bt`` (``AbstractOccupancyOcTree::readBinary``): the text header
+  ``# Octomap OcTree binary file`` / ``id`` / ``size`` / ``res`` / ``data``, or the
+  header-less 2010 layout (int32 tree type 3, float64 resolution, uint32 size). The node
+  stream stores two bytes per inner node, two bits per child: ``01`` free leaf, ``10``
+  occupied leaf, ``11`` inner node (its own two bytes follow, depth first), ``00`` none
+  (``OccupancyOcTreeBase::readBinaryNode``). Leaves get octomap's clamping log-odds.
+  Every occupancy tree writes the same stream, so a ``ColorOcTree`` or ``OcTreeStamped``
+  header loads as an ``OcTree``, as octomap does.
+- ``.ot`` (``AbstractOcTree::read``): header ``# Octomap OcTree file``, then per node,
+  depth first, its data (float32 log-odds; plus r, g, b for ``ColorOcTree``; plus a uint32
+  timestamp for ``OcTreeStamped``) and a byte whose bit ``i`` says child ``i`` follows
+  (``OcTreeBaseImpl::readNodesRecurs``).
+
+Child ``i`` of a node lies at ``+half`` along x if bit 0 of ``i`` is set, y for bit 1,
+z for bit 2 (octomap's ``computeChildKey``).
+
+Untrusted input: every read is bounds-checked; a file is rejected with
+:class:`~kb.errors.BadInput` when it is truncated, has bytes after its last node,
+declares a ``size`` that is not the number of nodes it holds, more than
+:data:`MAX_NODES` nodes, a resolution that is not a finite positive number, an unknown
+tree type, a node below depth 16, or a NaN log-odds. Memory is allocated only after the
+structure has been counted, so it is proportional to what the file really holds.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from kb.errors import BadInput
+
+#: Most nodes (inner and leaves) a file may declare and hold: four times Freiburg's
+#: campus map (5.5 M nodes). The leaf table costs 20 bytes a leaf, so this bounds the
+#: decoder's memory at about 400 MB whatever an upload claims.
+MAX_NODES = 20_000_000
+
+#: Most header bytes read before ``data`` must have appeared.
+MAX_HEADER_BYTES = 64 * 1024
+
+TREE_DEPTH = 16
+KEY_OFFSET = 32768  # octomap's tree_max_val: key of voxel index 0
+
+BT_HEADER = b"# Octomap OcTree binary file"
+OT_HEADER = b"# Octomap OcTree file"
+
+#: Bytes of node data before the child byte in ``.ot``, by tree type
+#: (``OcTreeNode``: float log-odds; ``ColorOcTreeNode``: + 3 colour bytes;
+#: ``OcTreeNodeStamped``: + uint32 timestamp).
+OT_NODE_DATA_BYTES = {"OcTree": 4, "ColorOcTree": 7, "OcTreeStamped": 8}
+
+#: Tree types whose ``writeBinary`` produces the occupancy-only ``.bt`` stream.
+BT_TREE_TYPES = ("OcTree", "ColorOcTree", "OcTreeStamped")
+
+
+def _logodds(probability: float) -> np.float32:
+    """octomap's ``logodds(p) = log(p / (1 - p))``, stored as a float like octomap does."""
+    return np.float32(math.log(probability / (1.0 - probability)))
+
+
+#: Log-odds octomap gives ``.bt`` leaves: its default clamping thresholds 0.971 and
+#: 0.1192 (``OccupancyOcTreeBase``'s constructor), i.e. 3.5110307 and -2.0000279.
+OCCUPIED_LOG_ODDS = _logodds(0.971)
+FREE_LOG_ODDS = _logodds(0.1192)
+#: Log-odds octomap gives a ``.bt`` inner node that turns out to have no children:
+#: ``getMaxChildLogOdds()`` of no children, ``-FLT_MAX``. Such a node is a (free) leaf.
+CHILDLESS_LOG_ODDS = np.float32(-np.finfo(np.float32).max)
+
+
+@dataclass(frozen=True)
+class OctoMap:
+    """The leaves of an OctoMap, as a flat table.
+
+    Attributes
+    ----------
+    resolution : float
+        Edge of one voxel, metres.
+    tree_type : str
+        ``"OcTree"``, ``"ColorOcTree"`` or ``"OcTreeStamped"``.
+    origin : ndarray of int32, shape (n, 3)
+        Voxel index (x, y, z) of each leaf's lower corner: octomap key minus 32768.
+    size : ndarray of int32, shape (n,)
+        Edge of each leaf in voxels, ``2**(16 - depth)``.
+    log_odds : ndarray of float32, shape (n,)
+        Each leaf's occupancy log-odds.
+    color : ndarray of uint8, shape (n, 3), or None
+        r, g, b of each leaf for a ``ColorOcTree`` read from ``.ot``, else None.
+    """
+
+    resolution: float
+    tree_type: str
+    origin: np.ndarray
+    size: np.ndarray
+    log_odds: np.ndarray
+    color: np.ndarray | None = None
+
+    @property
+    def leaf_count(self) -> int:
+        return int(self.size.shape[0])
+
+    def occupied(self, threshold: float = 0.5) -> np.ndarray:
+        """Boolean mask of the occupied leaves.
+
+        A leaf is occupied when its log-odds is at least ``logodds(threshold)``, compared
+        in float32 as octomap's ``isNodeOccupied`` does.
+
+        Parameters
+        ----------
+        threshold : float
+            Occupancy probability, strictly between 0 and 1.
+
+        Raises
+        ------
+        BadInput
+            ``threshold`` is not strictly between 0 and 1.
+        """
+        return self.log_odds >= occupancy_log_odds(threshold)
+
+    def extent(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corner (x, y, z) of the box around all leaves, metres.
+
+        Raises
+        ------
+        BadInput
+            The map has no leaves.
+        """
+        low, high = self.voxel_bounds()
+        return low * self.resolution, high * self.resolution
+
+    def voxel_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lowest voxel index and one past the highest, (x, y, z), over all leaves (int64).
+
+        Raises
+        ------
+        BadInput
+            The map has no leaves.
+        """
+        if self.leaf_count == 0:
+            raise BadInput("the OctoMap has no leaves", code="empty_octomap")
+        low = self.origin.min(axis=0).astype(np.int64)
+        high = (self.origin.astype(np.int64) + self.size[:, None]).max(axis=0)
+        return low, high
+
+
+def occupancy_log_odds(threshold: float) -> np.float32:
+    """``logodds(threshold)`` as the float32 octomap compares leaves with.
+
+    Raises
+    ------
+    BadInput
+        ``threshold`` is not a number strictly between 0 and 1.
+    """
+    try:
+        value = float(threshold)
+    except (TypeError, ValueError):
+        raise BadInput(f"threshold must be a probability, got {threshold!r}") from None
+    if not 0.0 < value < 1.0:
+        raise BadInput(f"threshold must be strictly between 0 and 1, got {threshold!r}")
+    return _logodds(value)
+
+
+# --------------------------------------------------------------------------- kernels
+
+def _jit(function):
+    """Compile with numba, caching the machine code when a cache directory is writable.
+
+    numba puts the cache in ``__pycache__`` beside this file, or else in the user's cache
+    directory; when neither is writable it refuses ``cache=True`` at decoration time, and
+    we compile on first use instead of failing to import.
+    """
+    import numba
+
+    try:
+        return numba.njit(cache=True, nogil=True, boundscheck=False)(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(cache=False, nogil=True, boundscheck=False)(function)
+
+
+# Status codes the fill kernels return; turned into messages by _raise_walk_error.
+_OK, _TRUNCATED, _TOO_DEEP = 0, 1, 2
+
+# Both node streams are depth first, so the next record always belongs to the most
+# recently announced inner node that has not been read yet: a stack of pending nodes
+# (at most 7 siblings per level, plus one node's 8 children) replays the recursion.
+_STACK = 8 * (TREE_DEPTH + 1)
+
+
+def _fill_bt_leaves(buf, pos, records, origin, size, state):
+    """Walk ``records`` two-byte ``.bt`` records from ``buf[pos]`` (the root's).
+
+    Writes each leaf's lower corner (voxel index), size (voxels) and state (1 free,
+    2 occupied, 3 inner node without children) into the arrays, which must hold every
+    leaf. Returns ``(status, record index where it stopped, leaves written)``.
+    """
+    n = buf.shape[0]
+    corner = np.empty((_STACK, 3), np.int64)
+    level = np.empty(_STACK, np.int64)
+    corner[0, 0] = -32768
+    corner[0, 1] = -32768
+    corner[0, 2] = -32768
+    level[0] = 0
+    top = 1
+    leaves = 0
+    for r in range(records):
+        if top == 0 or pos + 2 > n:
+            return _TRUNCATED, r, leaves
+        top -= 1
+        x = corner[top, 0]
+        y = corner[top, 1]
+        z = corner[top, 2]
+        depth = level[top]
+        code = np.int64(buf[pos]) | (np.int64(buf[pos + 1]) << 8)
+        pos += 2
+        if code == 0:
+            # octomap makes it a leaf with getMaxChildLogOdds() of no children.
+            origin[leaves, 0] = x
+            origin[leaves, 1] = y
+            origin[leaves, 2] = z
+            size[leaves] = np.int64(1) << (TREE_DEPTH - depth)
+            state[leaves] = 3
+            leaves += 1
+            continue
+        if depth == TREE_DEPTH:
+            return _TOO_DEEP, r, leaves
+        half = np.int64(1) << (TREE_DEPTH - 1 - depth)
+        for i in range(8):
+            kind = (code >> (2 * i)) & 3
+            if kind == 1 or kind == 2:
+                origin[leaves, 0] = x + half * (i & 1)
+                origin[leaves, 1] = y + half * ((i >> 1) & 1)
+                origin[leaves, 2] = z + half * ((i >> 2) & 1)
+                size[leaves] = half
+                state[leaves] = kind
+                leaves += 1
+        # Push inner children last-first so child 0's subtree is read next.
+        for i in range(7, -1, -1):
+            if (code >> (2 * i)) & 3 == 3:
+                if top == _STACK:
+                    return _TOO_DEEP, r, leaves
+                corner[top, 0] = x + half * (i & 1)
+                corner[top, 1] = y + half * ((i >> 1) & 1)
+                corner[top, 2] = z + half * ((i >> 2) & 1)
+                level[top] = depth + 1
+                top += 1
+    return _OK, records, leaves
+
+
+def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
+    """Walk ``records`` ``.ot`` node records of ``step`` bytes (data, then the child
+    byte) from ``buf[pos]``, the root's.
+
+    Writes each leaf's lower corner, size and the offset of its record in ``buf`` (its
+    data is decoded afterwards by numpy). Returns ``(status, record index, leaves)``.
+    """
+    n = buf.shape[0]
+    corner = np.empty((_STACK, 3), np.int64)
+    level = np.empty(_STACK, np.int64)
+    corner[0, 0] = -32768
+    corner[0, 1] = -32768
+    corner[0, 2] = -32768
+    level[0] = 0
+    top = 1
+    leaves = 0
+    for r in range(records):
+        if top == 0 or pos + step > n:
+            return _TRUNCATED, r, leaves
+        top -= 1
+        x = corner[top, 0]
+        y = corner[top, 1]
+        z = corner[top, 2]
+        depth = level[top]
+        mask = np.int64(buf[pos + step - 1])
+        if mask == 0:
+            origin[leaves, 0] = x
+            origin[leaves, 1] = y
+            origin[leaves, 2] = z
+            size[leaves] = np.int64(1) << (TREE_DEPTH - depth)
+            record[leaves] = pos
+            leaves += 1
+        elif depth == TREE_DEPTH:
+            return _TOO_DEEP, r, leaves
+        else:
+            half = np.int64(1) << (TREE_DEPTH - 1 - depth)
+            for i in range(7, -1, -1):
+                if (mask >> i) & 1:
+                    if top == _STACK:
+                        return _TOO_DEEP, r, leaves
+                    corner[top, 0] = x + half * (i & 1)
+                    corner[top, 1] = y + half * ((i >> 1) & 1)
+                    corner[top, 2] = z + half * ((i >> 2) & 1)
+                    level[top] = depth + 1
+                    top += 1
+        pos += step
+    return _OK, records, leaves
+
+
+_kernels: dict = {}
+
+
+def _kernel(name: str):
+    """The compiled kernel ``name``, compiled (or loaded from numba's cache) on first use,
+    so that importing this module, and commands that never decode, stay fast."""
+    kernel = _kernels.get(name)
+    if kernel is None:
+        kernel = _kernels[name] = _jit(globals()[name])
+    return kernel
+
+
+# --------------------------------------------------------------------------- reading
+
+def read_octomap(data: bytes) -> OctoMap:
+    """Decode an OctoMap file (``.bt`` with or without text header, or ``.ot``).
+
+    The format is recognised by content. Leaves come out in depth-first order.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file.
+
+    Returns
+    -------
+    OctoMap
+        The leaves. ``.bt`` leaves carry octomap's clamping log-odds
+        (:data:`OCCUPIED_LOG_ODDS`, :data:`FREE_LOG_ODDS`).
+
+    Raises
+    ------
+    BadInput
+        The bytes are not a well-formed OctoMap (the message says what is wrong and
+        where).
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise BadInput(f"data must be bytes, got {type(data).__name__}")
+    data = bytes(data)
+    if data.startswith(BT_HEADER):
+        header, start = _read_text_header(data, "binary (.bt)")
+        tree_type = _bt_tree_type(header["id"])
+        return _read_bt_stream(data, start, header["size"], header["res"], tree_type)
+    if data.startswith(OT_HEADER):
+        header, start = _read_text_header(data, ".ot")
+        tree_type = header["id"]
+        if tree_type not in OT_NODE_DATA_BYTES:
+            raise BadInput(f"unknown OctoMap tree type {tree_type!r} in the .ot header "
+                           f"(known: {', '.join(OT_NODE_DATA_BYTES)})", code="bad_octomap")
+        return _read_ot_stream(data, start, header["size"], header["res"], tree_type)
+    return _read_legacy_bt(data)
+
+
+def _read_text_header(data: bytes, what: str) -> tuple[dict, int]:
+    """Parse the header lines after the first, up to ``data``, like octomap's
+    ``readBinaryFileHeader``/``readHeader``: ``#`` lines and unknown keywords are skipped,
+    ``id``, ``size`` and ``res`` take the next word. Returns the values and the offset of
+    the first node byte."""
+    first_end = data.find(b"\n")
+    if first_end < 0:
+        raise BadInput(f"OctoMap {what} header ends after its first line", code="bad_octomap")
+    pos = first_end + 1
+    values: dict[str, str] = {}
+    while True:
+        end = data.find(b"\n", pos, pos + MAX_HEADER_BYTES)
+        if end < 0 or end > MAX_HEADER_BYTES:
+            raise BadInput(f"OctoMap {what} header has no 'data' line in its first "
+                           f"{MAX_HEADER_BYTES} bytes", code="bad_octomap")
+        words = data[pos:end].split()
+        pos = end + 1
+        if not words or words[0].startswith(b"#"):
+            continue
+        keyword = words[0].decode("latin-1")
+        if keyword == "data":
+            break
+        if keyword in ("id", "size", "res"):
+            if len(words) < 2:
+                raise BadInput(f"OctoMap {what} header line {keyword!r} has no value",
+                               code="bad_octomap")
+            values[keyword] = words[1].decode("latin-1")
+    if "id" not in values:
+        raise BadInput(f"OctoMap {what} header has no 'id' (tree type)", code="bad_octomap")
+    if "size" not in values:
+        raise BadInput(f"OctoMap {what} header has no 'size'", code="bad_octomap")
+    if "res" not in values:
+        raise BadInput(f"OctoMap {what} header has no 'res'", code="bad_octomap")
+    if not re.fullmatch(r"[0-9]{1,12}", values["size"]):
+        raise BadInput(f"OctoMap header 'size' must be a node count, got {values['size']!r}",
+                       code="bad_octomap")
+    try:
+        resolution = float(values["res"])
+    except ValueError:
+        raise BadInput(f"OctoMap header 'res' must be a number, got {values['res']!r}",
+                       code="bad_octomap") from None
+    return {"id": values["id"], "size": int(values["size"]), "res": resolution}, pos
+
+
+def _bt_tree_type(tree_id: str) -> str:
+    if tree_id == "1":  # octomap's deprecated id for OcTree
+        return "OcTree"
+    if tree_id not in BT_TREE_TYPES:
+        raise BadInput(f"unknown OctoMap tree type {tree_id!r} in the .bt header "
+                       f"(known: {', '.join(BT_TREE_TYPES)})", code="bad_octomap")
+    # The binary stream holds occupancy only: every occupancy tree reads as an OcTree.
+    return "OcTree"
+
+
+def _read_legacy_bt(data: bytes) -> OctoMap:
+    """The header-less 2010 ``.bt``: int32 tree type (3 = OcTree), float64 resolution,
+    uint32 size (``readBinaryLegacyHeader``)."""
+    if len(data) < 16:
+        raise BadInput("not an OctoMap file: no '# Octomap OcTree' header and too short "
+                       "for the 2010 binary layout", code="bad_octomap")
+    tree_type, resolution, size = struct.unpack_from("<idI", data, 0)
+    if tree_type != 3:
+        raise BadInput("not an OctoMap file: no '# Octomap OcTree' header, and the 2010 "
+                       f"binary layout's tree type is {tree_type}, not 3 (OcTree)",
+                       code="bad_octomap")
+    return _read_bt_stream(data, 16, size, resolution, "OcTree")
+
+
+def _check_header_values(declared_size: int, resolution: float) -> None:
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise BadInput(f"OctoMap resolution must be a finite number > 0 metres, got {resolution!r}",
+                       code="bad_octomap")
+    if declared_size > MAX_NODES:
+        raise BadInput(f"OctoMap 'size' claims {declared_size} nodes, more than the "
+                       f"{MAX_NODES} this service reads", code="octomap_too_large")
+
+
+# Per byte of a .bt record: how many of its four children exist, and how many are inner.
+_PAIRS = (np.arange(256)[:, None] >> (2 * np.arange(4))) & 3
+_BT_CHILDREN = (_PAIRS != 0).sum(axis=1).astype(np.int32)
+_BT_INNER = (_PAIRS == 3).sum(axis=1).astype(np.int32)
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.int32)
+
+_COUNT_CHUNK = 1 << 20  # records counted per numpy step: bounds the counting memory
+
+
+def _count_records(announced, available: int) -> int:
+    """How many records the depth-first stream holds.
+
+    ``announced(lo, hi)`` gives, for records ``lo`` to ``hi``, how many inner children
+    each announces. Before any record one node (the root) is pending; each record
+    consumes one and adds its inner children; the tree ends when none is pending.
+    Counted chunk by chunk so that memory stays small and a short tree stops early.
+
+    Raises
+    ------
+    BadInput
+        The bytes end while nodes are still pending (truncated file).
+    """
+    pending = 1
+    for lo in range(0, available, _COUNT_CHUNK):
+        hi = min(lo + _COUNT_CHUNK, available)
+        after = pending + np.cumsum(announced(lo, hi) - 1, dtype=np.int64)
+        done = np.flatnonzero(after == 0)
+        if done.size:
+            return lo + int(done[0]) + 1
+        pending = int(after[-1])
+    raise BadInput(f"OctoMap file is truncated: its node stream ends with {pending} "
+                   "announced nodes still unread", code="bad_octomap")
+
+
+def _check_stream(declared_size: int, nodes: int, end: int, length: int) -> None:
+    if nodes != declared_size:
+        raise BadInput(f"OctoMap 'size' says {declared_size} nodes but the file holds "
+                       f"{nodes}", code="bad_octomap")
+    if end != length:
+        raise BadInput(f"OctoMap file has {length - end} bytes after its last node "
+                       f"(at byte {end})", code="bad_octomap")
+
+
+def _check_fill(status: int, record: int, at: int) -> None:
+    if status == _TOO_DEEP:
+        raise BadInput(f"OctoMap node record {record} (byte {at}) has children below "
+                       f"depth {TREE_DEPTH}, the voxel level", code="bad_octomap")
+    if status != _OK:  # cannot happen after a successful count; never trust it silently
+        raise BadInput(f"OctoMap node stream is inconsistent at record {record} (byte {at})",
+                       code="bad_octomap")
+
+
+def _read_bt_stream(data: bytes, start: int, declared_size: int, resolution: float,
+                    tree_type: str) -> OctoMap:
+    _check_header_values(declared_size, resolution)
+    if declared_size == 0:
+        # octomap reads no node stream for an empty tree.
+        _check_stream(0, 0, start, len(data))
+        return _empty(resolution, tree_type)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    body = buf[start:]
+    low, high = body[0::2], body[1::2]
+    records = _count_records(lambda lo, hi: _BT_INNER[low[lo:hi]] + _BT_INNER[high[lo:hi]],
+                             len(body) // 2)
+    low, high = low[:records], high[:records]
+    nodes = 1 + int(_BT_CHILDREN[low].sum(dtype=np.int64) + _BT_CHILDREN[high].sum(dtype=np.int64))
+    _check_stream(declared_size, nodes, start + 2 * records, len(data))
+    leaves = nodes - int(np.count_nonzero(low | high))
+    origin = np.empty((leaves, 3), np.int32)
+    size = np.empty(leaves, np.int32)
+    state = np.empty(leaves, np.uint8)
+    status, record, _ = _kernel("_fill_bt_leaves")(buf, start, records, origin, size, state)
+    _check_fill(status, record, start + 2 * record)
+    log_odds = np.where(state == 2, OCCUPIED_LOG_ODDS, FREE_LOG_ODDS)
+    log_odds[state == 3] = CHILDLESS_LOG_ODDS
+    return OctoMap(float(resolution), tree_type, origin, size, log_odds.astype(np.float32))
+
+
+def _read_ot_stream(data: bytes, start: int, declared_size: int, resolution: float,
+                    tree_type: str) -> OctoMap:
+    _check_header_values(declared_size, resolution)
+    if declared_size == 0:
+        _check_stream(0, 0, start, len(data))
+        return _empty(resolution, tree_type)
+    step = OT_NODE_DATA_BYTES[tree_type] + 1
+    buf = np.frombuffer(data, dtype=np.uint8)
+    masks = buf[start + step - 1::step]
+    records = _count_records(lambda lo, hi: _POPCOUNT[masks[lo:hi]], len(masks))
+    _check_stream(declared_size, records, start + step * records, len(data))
+    leaves = int(np.count_nonzero(masks[:records] == 0))
+    origin = np.empty((leaves, 3), np.int32)
+    size = np.empty(leaves, np.int32)
+    record = np.empty(leaves, np.int64)
+    status, at, _ = _kernel("_fill_ot_leaves")(buf, start, step, records, origin, size, record)
+    _check_fill(status, at, start + step * at)
+    # Gather each leaf's 4 log-odds bytes (unaligned) and view them as little-endian float32.
+    log_odds = buf[record[:, None] + np.arange(4)].view("<f4").reshape(-1).astype(np.float32)
+    nan = np.flatnonzero(np.isnan(log_odds))
+    if nan.size:
+        raise BadInput(f"OctoMap leaf at byte {int(record[nan[0]])} has a NaN log-odds",
+                       code="bad_octomap")
+    color = buf[record[:, None] + np.arange(4, 7)] if tree_type == "ColorOcTree" else None
+    return OctoMap(float(resolution), tree_type, origin, size, log_odds, color)
+
+
+def _empty(resolution: float, tree_type: str) -> OctoMap:
+    return OctoMap(float(resolution), tree_type, np.zeros((0, 3), np.int32),
+                   np.zeros(0, np.int32), np.zeros(0, np.float32),
+                   np.zeros((0, 3), np.uint8) if tree_type == "ColorOcTree" else None)
+
+
+# --------------------------------------------------------------------------- writing
+
+def write_bt(octomap: OctoMap) -> bytes:
+    """Encode the leaves as a ``.bt`` file with a text header, as octomap's ``writeBinary``.
+
+    A ``.bt`` stores occupancy only: a leaf is written occupied when its log-odds is
+    >= 0 (octomap's ``isNodeOccupied`` at 0.5), so octomap reads it back with the
+    clamping log-odds :data:`OCCUPIED_LOG_ODDS` / :data:`FREE_LOG_ODDS`. The leaves are
+    written as given (no pruning): octomap reads back exactly this leaf set.
+
+    Parameters
+    ----------
+    octomap : OctoMap
+        Leaves that are aligned cubes of 1 to 2**15 voxels inside the key range and do
+        not overlap.
+
+    Returns
+    -------
+    bytes
+        The file.
+
+    Raises
+    ------
+    BadInput
+        A leaf is misaligned, outside the tree, overlaps another, or covers the whole
+        tree (which ``.bt`` cannot express).
+    """
+    resolution = float(octomap.resolution)
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise BadInput(f"resolution must be a finite number > 0 metres, got {octomap.resolution!r}")
+    origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
+    size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
+    occupied = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1) >= np.float32(0.0)
+    if not origin.shape[0] == size.shape[0] == occupied.shape[0]:
+        raise BadInput(f"origin, size and log_odds disagree on the number of leaves: "
+                       f"{origin.shape[0]}, {size.shape[0]}, {occupied.shape[0]}")
+    depth = _leaf_depth(origin, size)
+    key = origin + KEY_OFFSET
+    morton = _morton(key)
+
+    # Inner nodes at each depth: the distinct ancestors of the leaves below it.
+    inner = []  # per depth k: sorted unique prefixes (morton >> 3 * (16 - k))
+    for k in range(TREE_DEPTH):
+        prefixes = np.unique(morton[depth > k] >> (3 * (TREE_DEPTH - k)))
+        leaves_here = morton[depth == k] >> (3 * (TREE_DEPTH - k))
+        if leaves_here.size and np.isin(leaves_here, prefixes).any():
+            raise BadInput("leaves overlap: a leaf contains another leaf")
+        inner.append(prefixes)
+    if np.unique(np.stack([morton, depth]), axis=1).shape[1] != morton.size:
+        raise BadInput("leaves overlap: the same leaf appears twice")
+
+    codes = [np.zeros(prefixes.size, np.int64) for prefixes in inner]
+    for k in range(TREE_DEPTH):
+        # Leaf children of depth-k inner nodes, then inner children (depth k + 1).
+        here = depth == k + 1
+        child = morton[here] >> (3 * (TREE_DEPTH - k - 1))
+        value = np.where(occupied[here], 2, 1)
+        if k + 1 < TREE_DEPTH:
+            child = np.concatenate([child, inner[k + 1]])
+            value = np.concatenate([value, np.full(inner[k + 1].size, 3)])
+        parent = np.searchsorted(inner[k], child >> 3)
+        np.bitwise_or.at(codes[k], parent, value << (2 * (child & 7)))
+
+    # The stream lists inner nodes depth first: by position, ancestors before descendants.
+    full = np.concatenate([p << (3 * (TREE_DEPTH - k)) for k, p in enumerate(inner)])
+    node_depth = np.concatenate([np.full(p.size, k) for k, p in enumerate(inner)])
+    order = np.lexsort((node_depth, full))
+    stream = np.concatenate(codes)[order]
+    records = np.empty((stream.size, 2), np.uint8)
+    records[:, 0] = stream & 0xFF
+    records[:, 1] = stream >> 8
+    nodes = stream.size + morton.size
+    header = (f"{BT_HEADER.decode()}\n"
+              "# (feel free to add / change comments, but leave the first line as it is!)\n"
+              f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
+    return header + (records.tobytes() if nodes else b"")
+
+
+def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Depth of each leaf from its size; checks sizes, alignment and the key range."""
+    if size.size == 0:
+        return np.zeros(0, np.int64)
+    if ((size < 1) | (size > 2 ** 15) | (size & (size - 1) != 0)).any():
+        bad = size[(size < 1) | (size > 2 ** 15) | (size & (size - 1) != 0)][0]
+        raise BadInput(f"leaf size must be a power of two from 1 to 32768 voxels, got {int(bad)}")
+    key = origin + KEY_OFFSET
+    if ((key < 0) | (key + size[:, None] > 2 ** TREE_DEPTH)).any():
+        raise BadInput("a leaf lies outside the octree's key range [-32768, 32768) voxels")
+    if (key % size[:, None] != 0).any():
+        raise BadInput("a leaf's lower corner is not aligned to its size")
+    return TREE_DEPTH - np.log2(size).round().astype(np.int64)
+
+
+def _morton(key: np.ndarray) -> np.ndarray:
+    """Interleave the 16 key bits of x, y, z (x lowest), octomap's child order."""
+    code = np.zeros(key.shape[0], np.int64)
+    for bit in range(TREE_DEPTH):
+        for axis in range(3):
+            code |= ((key[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return code
+
+
+def octomap_from_voxels(occupied: np.ndarray, free: np.ndarray, resolution: float,
+                        corner=(0, 0, 0)) -> OctoMap:
+    """Build the pruned leaf set of a voxel grid, as octomap's ``prune`` leaves it.
+
+    Every aligned block of 2**k voxels a side (aligned in octomap's key space, k <= 15)
+    whose voxels are all occupied, or all free, becomes one leaf; voxels neither occupied
+    nor free are unknown (no leaf).
+
+    Parameters
+    ----------
+    occupied, free : ndarray of bool, shape (nx, ny, nz)
+        Which voxels are occupied and which are free; never both.
+    resolution : float
+        Voxel edge, metres.
+    corner : sequence of 3 int
+        Voxel index (x, y, z) of element ``[0, 0, 0]``.
+
+    Returns
+    -------
+    OctoMap
+        An ``OcTree`` with octomap's clamping log-odds.
+
+    Raises
+    ------
+    BadInput
+        The arrays differ in shape, are not 3-D booleans, overlap, or reach outside the
+        key range; or the resolution is not a finite positive number.
+    """
+    occupied = np.asarray(occupied)
+    free = np.asarray(free)
+    if occupied.ndim != 3 or occupied.dtype != bool:
+        raise BadInput(f"occupied must be a 3-D bool array, got {occupied.ndim}-D {occupied.dtype}")
+    if free.shape != occupied.shape or free.dtype != bool:
+        raise BadInput(f"free must be a bool array of shape {occupied.shape}, "
+                       f"got {free.shape} {free.dtype}")
+    if (occupied & free).any():
+        raise BadInput("a voxel cannot be both occupied and free")
+    resolution = float(resolution)
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise BadInput(f"resolution must be a finite number > 0 metres, got {resolution!r}")
+    lo = np.asarray(corner, dtype=np.int64).reshape(-1)
+    if lo.shape != (3,):
+        raise BadInput(f"corner must be 3 voxel indices, got {corner!r}")
+    lo = lo + KEY_OFFSET
+    if (lo < 0).any() or (lo + occupied.shape > 2 ** TREE_DEPTH).any():
+        raise BadInput(f"voxels at corner {tuple(corner)} with shape {occupied.shape} reach "
+                       "outside the octree's key range [-32768, 32768)")
+
+    MIXED = 3  # a block holding leaves that are not all one leaf
+    state = np.zeros(occupied.shape, np.uint8)
+    state[free] = 1
+    state[occupied] = 2
+    origins, sizes, states = [], [], []
+
+    def emit(mask, level, lo_level):
+        index = np.argwhere(mask)
+        origins.append(((index + lo_level) << level) - KEY_OFFSET)
+        sizes.append(np.full(index.shape[0], 1 << level))
+        states.append(state[mask])
+
+    for level in range(TREE_DEPTH - 1):
+        if state.size == 0:
+            break
+        pad_lo = lo % 2
+        pad_hi = -(lo + state.shape) % 2
+        padded = np.pad(state, list(zip(pad_lo, pad_hi)))
+        nx, ny, nz = (s // 2 for s in padded.shape)
+        children = padded.reshape(nx, 2, ny, 2, nz, 2).transpose(0, 2, 4, 1, 3, 5).reshape(nx, ny, nz, 8)
+        first = children[..., 0]
+        same = (children == first[..., None]).all(axis=-1)
+        parent = np.where(same, first, MIXED).astype(np.uint8)
+        # A leaf is a uniform block whose parent block is not uniform.
+        leaf = (state == 1) | (state == 2)
+        leaf &= np.repeat(np.repeat(np.repeat(parent == MIXED, 2, 0), 2, 1), 2, 2)[
+            pad_lo[0]:pad_lo[0] + state.shape[0],
+            pad_lo[1]:pad_lo[1] + state.shape[1],
+            pad_lo[2]:pad_lo[2] + state.shape[2]]
+        emit(leaf, level, lo)
+        state = parent
+        lo = (lo - pad_lo) // 2
+    else:
+        emit((state == 1) | (state == 2), TREE_DEPTH - 1, lo)
+
+    origin = np.concatenate(origins).astype(np.int32) if origins else np.zeros((0, 3), np.int32)
+    size = np.concatenate(sizes).astype(np.int32) if sizes else np.zeros(0, np.int32)
+    leaf_state = np.concatenate(states) if states else np.zeros(0, np.uint8)
+    log_odds = np.where(leaf_state == 2, OCCUPIED_LOG_ODDS, FREE_LOG_ODDS).astype(np.float32)
+    return OctoMap(resolution, "OcTree", origin, size, log_odds)
