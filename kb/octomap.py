@@ -38,6 +38,7 @@ structure has been counted, so it is proportional to what the file really holds.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import struct
@@ -45,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kb.compiled import kernel
 from kb.errors import BadInput
 
 #: Most nodes (inner and leaves) a file may declare and hold: four times Freiburg's
@@ -111,6 +113,32 @@ class OctoMap:
     log_odds: np.ndarray
     color: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        # Arrays are coerced once, here, to the dtypes the kernels are compiled for.
+        origin = np.ascontiguousarray(self.origin, dtype=np.int32)
+        n = origin.shape[0] if origin.ndim == 2 else -1
+        if origin.ndim != 2 or origin.shape[1] != 3:
+            raise BadInput(f"origin must have shape (n, 3), got {origin.shape}")
+        size = np.ascontiguousarray(self.size, dtype=np.int32)
+        log_odds = np.ascontiguousarray(self.log_odds, dtype=np.float32)
+        if size.shape != (n,) or log_odds.shape != (n,):
+            raise BadInput(f"size and log_odds must have shape ({n},), got {size.shape} "
+                           f"and {log_odds.shape}")
+        color = self.color
+        if color is not None:
+            color = np.ascontiguousarray(color, dtype=np.uint8)
+            if color.shape != (n, 3):
+                raise BadInput(f"color must have shape ({n}, 3), got {color.shape}")
+        if self.tree_type not in OT_NODE_DATA_BYTES:
+            raise BadInput(f"tree_type must be one of {', '.join(OT_NODE_DATA_BYTES)}, "
+                           f"got {self.tree_type!r}")
+        resolution = float(self.resolution)
+        if not (math.isfinite(resolution) and resolution > 0):
+            raise BadInput(f"resolution must be a finite number > 0 metres, got {self.resolution!r}")
+        for name, value in (("resolution", resolution), ("origin", origin), ("size", size),
+                            ("log_odds", log_odds), ("color", color)):
+            object.__setattr__(self, name, value)
+
     @property
     def leaf_count(self) -> int:
         return int(self.size.shape[0])
@@ -154,9 +182,12 @@ class OctoMap:
         """
         if self.leaf_count == 0:
             raise BadInput("the OctoMap has no leaves", code="empty_octomap")
-        low = self.origin.min(axis=0).astype(np.int64)
-        high = (self.origin.astype(np.int64) + self.size[:, None]).max(axis=0)
-        return low, high
+        low, high = self._bounds
+        return low.copy(), high.copy()
+
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return _leaf_bounds(self.origin, self.size)
 
 
 def occupancy_log_odds(threshold: float) -> np.float32:
@@ -178,22 +209,7 @@ def occupancy_log_odds(threshold: float) -> np.float32:
 
 # --------------------------------------------------------------------------- kernels
 
-def _jit(function):
-    """Compile with numba, caching the machine code when a cache directory is writable.
-
-    numba puts the cache in ``__pycache__`` beside this file, or else in the user's cache
-    directory; when neither is writable it refuses ``cache=True`` at decoration time, and
-    we compile on first use instead of failing to import.
-    """
-    import numba
-
-    try:
-        return numba.njit(cache=True, nogil=True, boundscheck=False)(function)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, nogil=True, boundscheck=False)(function)
-
-
-# Status codes the fill kernels return; turned into messages by _raise_walk_error.
+# Status codes the fill kernels return; turned into messages by _check_fill.
 _OK, _TRUNCATED, _TOO_DEEP = 0, 1, 2
 
 # Both node streams are depth first, so the next record always belongs to the most
@@ -202,12 +218,14 @@ _OK, _TRUNCATED, _TOO_DEEP = 0, 1, 2
 _STACK = 8 * (TREE_DEPTH + 1)
 
 
-def _fill_bt_leaves(buf, pos, records, origin, size, state):
+@kernel
+def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
     """Walk ``records`` two-byte ``.bt`` records from ``buf[pos]`` (the root's).
 
-    Writes each leaf's lower corner (voxel index), size (voxels) and state (1 free,
-    2 occupied, 3 inner node without children) into the arrays, which must hold every
-    leaf. Returns ``(status, record index where it stopped, leaves written)``.
+    Writes each leaf's lower corner (voxel index), size (voxels) and log-odds (octomap's
+    clamping values; ``-FLT_MAX`` for an inner node without children) into the arrays,
+    which must hold every leaf. Returns ``(status, record index where it stopped,
+    leaves written)``.
     """
     n = buf.shape[0]
     corner = np.empty((_STACK, 3), np.int64)
@@ -234,7 +252,7 @@ def _fill_bt_leaves(buf, pos, records, origin, size, state):
             origin[leaves, 1] = y
             origin[leaves, 2] = z
             size[leaves] = np.int64(1) << (TREE_DEPTH - depth)
-            state[leaves] = 3
+            log_odds[leaves] = CHILDLESS_LOG_ODDS
             leaves += 1
             continue
         if depth == TREE_DEPTH:
@@ -247,7 +265,7 @@ def _fill_bt_leaves(buf, pos, records, origin, size, state):
                 origin[leaves, 1] = y + half * ((i >> 1) & 1)
                 origin[leaves, 2] = z + half * ((i >> 2) & 1)
                 size[leaves] = half
-                state[leaves] = kind
+                log_odds[leaves] = OCCUPIED_LOG_ODDS if kind == 2 else FREE_LOG_ODDS
                 leaves += 1
         # Push inner children last-first so child 0's subtree is read next.
         for i in range(7, -1, -1):
@@ -262,6 +280,7 @@ def _fill_bt_leaves(buf, pos, records, origin, size, state):
     return _OK, records, leaves
 
 
+@kernel
 def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
     """Walk ``records`` ``.ot`` node records of ``step`` bytes (data, then the child
     byte) from ``buf[pos]``, the root's.
@@ -311,16 +330,17 @@ def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
     return _OK, records, leaves
 
 
-_kernels: dict = {}
-
-
-def _kernel(name: str):
-    """The compiled kernel ``name``, compiled (or loaded from numba's cache) on first use,
-    so that importing this module, and commands that never decode, stay fast."""
-    kernel = _kernels.get(name)
-    if kernel is None:
-        kernel = _kernels[name] = _jit(globals()[name])
-    return kernel
+@kernel
+def _leaf_bounds(origin, size):
+    """Per axis, the lowest lower corner and the highest upper corner of the leaves."""
+    low = np.full(3, 1 << 40, np.int64)  # beyond any voxel index
+    high = np.full(3, -(1 << 40), np.int64)
+    for leaf in range(size.shape[0]):
+        for axis in range(3):
+            corner = np.int64(origin[leaf, axis])
+            low[axis] = min(low[axis], corner)
+            high[axis] = max(high[axis], corner + size[leaf])
+    return low, high
 
 
 # --------------------------------------------------------------------------- reading
@@ -441,38 +461,63 @@ def _check_header_values(declared_size: int, resolution: float) -> None:
                        f"{MAX_NODES} this service reads", code="octomap_too_large")
 
 
-# Per byte of a .bt record: how many of its four children exist, and how many are inner.
-_PAIRS = (np.arange(256)[:, None] >> (2 * np.arange(4))) & 3
-_BT_CHILDREN = (_PAIRS != 0).sum(axis=1).astype(np.int32)
-_BT_INNER = (_PAIRS == 3).sum(axis=1).astype(np.int32)
-_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(axis=1).astype(np.int32)
+@kernel
+def _count_bt_records(buf, pos):
+    """Count the records of the ``.bt`` node stream starting at ``buf[pos]``.
 
-_COUNT_CHUNK = 1 << 20  # records counted per numpy step: bounds the counting memory
-
-
-def _count_records(announced, available: int) -> int:
-    """How many records the depth-first stream holds.
-
-    ``announced(lo, hi)`` gives, for records ``lo`` to ``hi``, how many inner children
-    each announces. Before any record one node (the root) is pending; each record
-    consumes one and adds its inner children; the tree ends when none is pending.
-    Counted chunk by chunk so that memory stays small and a short tree stops early.
-
-    Raises
-    ------
-    BadInput
-        The bytes end while nodes are still pending (truncated file).
+    One node (the root) is pending before any record; each record consumes one and
+    announces its ``11`` children; the tree ends when none is pending. Returns
+    ``(records, nodes, leaves, pending)``: ``pending > 0`` means the bytes ran out first.
     """
+    n = buf.shape[0]
     pending = 1
-    for lo in range(0, available, _COUNT_CHUNK):
-        hi = min(lo + _COUNT_CHUNK, available)
-        after = pending + np.cumsum(announced(lo, hi) - 1, dtype=np.int64)
-        done = np.flatnonzero(after == 0)
-        if done.size:
-            return lo + int(done[0]) + 1
-        pending = int(after[-1])
-    raise BadInput(f"OctoMap file is truncated: its node stream ends with {pending} "
-                   "announced nodes still unread", code="bad_octomap")
+    records = 0
+    nodes = 1
+    inner = 0  # records with at least one child
+    while pending > 0 and pos + 2 <= n:
+        code = np.int64(buf[pos]) | (np.int64(buf[pos + 1]) << 8)
+        pos += 2
+        records += 1
+        pending -= 1
+        if code != 0:
+            inner += 1
+            for i in range(8):
+                kind = (code >> (2 * i)) & 3
+                if kind != 0:
+                    nodes += 1
+                    if kind == 3:
+                        pending += 1
+    return records, nodes, nodes - inner, pending
+
+
+@kernel
+def _count_ot_records(buf, pos, step):
+    """Count the ``step``-byte records of the ``.ot`` node stream from ``buf[pos]``.
+
+    Returns ``(records, leaves, pending)`` as :func:`_count_bt_records` (every record is
+    a node; a leaf is a record with child byte 0).
+    """
+    n = buf.shape[0]
+    pending = 1
+    records = 0
+    leaves = 0
+    while pending > 0 and pos + step <= n:
+        mask = buf[pos + step - 1]
+        pos += step
+        records += 1
+        pending -= 1
+        if mask == 0:
+            leaves += 1
+        else:
+            for i in range(8):
+                pending += (mask >> i) & 1
+    return records, leaves, pending
+
+
+def _check_truncated(pending: int) -> None:
+    if pending > 0:
+        raise BadInput(f"OctoMap file is truncated: its node stream ends with {pending} "
+                       "announced nodes still unread", code="bad_octomap")
 
 
 def _check_stream(declared_size: int, nodes: int, end: int, length: int) -> None:
@@ -501,22 +546,15 @@ def _read_bt_stream(data: bytes, start: int, declared_size: int, resolution: flo
         _check_stream(0, 0, start, len(data))
         return _empty(resolution, tree_type)
     buf = np.frombuffer(data, dtype=np.uint8)
-    body = buf[start:]
-    low, high = body[0::2], body[1::2]
-    records = _count_records(lambda lo, hi: _BT_INNER[low[lo:hi]] + _BT_INNER[high[lo:hi]],
-                             len(body) // 2)
-    low, high = low[:records], high[:records]
-    nodes = 1 + int(_BT_CHILDREN[low].sum(dtype=np.int64) + _BT_CHILDREN[high].sum(dtype=np.int64))
+    records, nodes, leaves, pending = _count_bt_records(buf, start)
+    _check_truncated(pending)
     _check_stream(declared_size, nodes, start + 2 * records, len(data))
-    leaves = nodes - int(np.count_nonzero(low | high))
     origin = np.empty((leaves, 3), np.int32)
     size = np.empty(leaves, np.int32)
-    state = np.empty(leaves, np.uint8)
-    status, record, _ = _kernel("_fill_bt_leaves")(buf, start, records, origin, size, state)
+    log_odds = np.empty(leaves, np.float32)
+    status, record, _ = _fill_bt_leaves(buf, start, records, origin, size, log_odds)
     _check_fill(status, record, start + 2 * record)
-    log_odds = np.where(state == 2, OCCUPIED_LOG_ODDS, FREE_LOG_ODDS)
-    log_odds[state == 3] = CHILDLESS_LOG_ODDS
-    return OctoMap(float(resolution), tree_type, origin, size, log_odds.astype(np.float32))
+    return OctoMap(float(resolution), tree_type, origin, size, log_odds)
 
 
 def _read_ot_stream(data: bytes, start: int, declared_size: int, resolution: float,
@@ -527,14 +565,13 @@ def _read_ot_stream(data: bytes, start: int, declared_size: int, resolution: flo
         return _empty(resolution, tree_type)
     step = OT_NODE_DATA_BYTES[tree_type] + 1
     buf = np.frombuffer(data, dtype=np.uint8)
-    masks = buf[start + step - 1::step]
-    records = _count_records(lambda lo, hi: _POPCOUNT[masks[lo:hi]], len(masks))
+    records, leaves, pending = _count_ot_records(buf, start, step)
+    _check_truncated(pending)
     _check_stream(declared_size, records, start + step * records, len(data))
-    leaves = int(np.count_nonzero(masks[:records] == 0))
     origin = np.empty((leaves, 3), np.int32)
     size = np.empty(leaves, np.int32)
     record = np.empty(leaves, np.int64)
-    status, at, _ = _kernel("_fill_ot_leaves")(buf, start, step, records, origin, size, record)
+    status, at, _ = _fill_ot_leaves(buf, start, step, records, origin, size, record)
     _check_fill(status, at, start + step * at)
     # Gather each leaf's 4 log-odds bytes (unaligned) and view them as little-endian float32.
     log_odds = buf[record[:, None] + np.arange(4)].view("<f4").reshape(-1).astype(np.float32)
