@@ -1,0 +1,93 @@
+"""octomap's own view of a file (through pyoctomap), and the map rules written out plainly.
+
+This is the reference :mod:`kb.octomap` and :mod:`kb.grid` are compared with. It shares
+no code with them: leaves come from octomap's leaf iterator, and maps are painted leaf
+by leaf with numpy slices, following DESIGN.md's rules as text.
+"""
+
+from __future__ import annotations
+
+import functools
+import gc
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyoctomap
+
+
+@dataclass(frozen=True)
+class ReferenceLeaves:
+    resolution: float
+    corner: np.ndarray    # (n, 3) int64 voxel index of the lower corner
+    size: np.ndarray      # (n,) int64 edge in voxels
+    log_odds: np.ndarray  # (n,) float32
+    color: np.ndarray | None
+
+    def sorted(self) -> ReferenceLeaves:
+        order = np.lexsort((self.corner[:, 2], self.corner[:, 1], self.corner[:, 0]))
+        return ReferenceLeaves(self.resolution, self.corner[order], self.size[order],
+                               self.log_odds[order],
+                               None if self.color is None else self.color[order])
+
+
+def _tree_id(path: Path) -> str:
+    for line in path.read_bytes()[:512].split(b"\n"):
+        if line.startswith(b"id "):
+            return line.split()[1].decode()
+    return "OcTree"
+
+
+@functools.lru_cache(maxsize=None)
+def octomap_leaves(path: Path) -> ReferenceLeaves:
+    """The leaves octomap itself reads from ``path`` (``readBinary`` for .bt, ``read`` for .ot)."""
+    path = Path(path)
+    if path.suffix == ".ot":
+        kind = pyoctomap.ColorOcTree if _tree_id(path) == "ColorOcTree" else pyoctomap.OcTree
+        tree = kind(0.1).read(str(path))
+        assert tree is not None, f"octomap cannot read {path}"
+    else:
+        tree = pyoctomap.OcTree(0.1)
+        assert tree.readBinary(str(path)), f"octomap cannot read {path}"
+    resolution = tree.getResolution()
+    centres, sizes, log_odds, colors = [], [], [], []
+    with_color = isinstance(tree, pyoctomap.ColorOcTree)
+    gc.disable()  # millions of small lists: generational GC would rescan them over and over
+    try:
+        for leaf in tree.begin_leafs():
+            centres.append(leaf.getCoordinate())
+            sizes.append(leaf.getSize())
+            log_odds.append(leaf.current_node.getLogOdds())
+            if with_color:
+                colors.append(leaf.getColor())
+    finally:
+        gc.enable()
+    voxels = np.rint(np.array(sizes, dtype=np.float64) / resolution).astype(np.int64)
+    # octomap reports a leaf's centre: lower corner = centre / res - edge / 2.
+    corner = np.rint(np.array(centres, dtype=np.float64).reshape(-1, 3) / resolution
+                     - voxels[:, None] / 2).astype(np.int64)
+    return ReferenceLeaves(resolution, corner, voxels, np.array(log_odds, np.float32),
+                           np.array(colors, np.uint8).reshape(-1, 3) if with_color else None)
+
+
+def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,
+                  threshold: float = 0.5) -> tuple[np.ndarray, tuple[float, float]]:
+    """Cells (row 0 = lowest y) and origin (x, y) by DESIGN.md's rules, leaf by leaf."""
+    x_min, y_min = leaves.corner[:, 0].min(), leaves.corner[:, 1].min()
+    x_max = (leaves.corner[:, 0] + leaves.size).max()
+    y_max = (leaves.corner[:, 1] + leaves.size).max()
+    state = np.zeros((y_max - y_min, x_max - x_min), np.int8)  # 0 unknown, 1 free, 2 occupied
+    occupied = leaves.log_odds >= np.float32(math.log(threshold / (1 - threshold)))
+    z0 = leaves.corner[:, 2]
+    reaches = (z0 <= last_layer) & (z0 + leaves.size - 1 >= first_layer)
+    value = np.where(occupied, 2, 1).astype(np.int8)
+    for edge in np.unique(leaves.size[reaches]):
+        chosen = reaches & (leaves.size == edge)
+        rows = leaves.corner[chosen, 1] - y_min
+        cols = leaves.corner[chosen, 0] - x_min
+        for dy in range(edge):  # every cell of every chosen leaf's square
+            for dx in range(edge):
+                np.maximum.at(state, (rows + dy, cols + dx), value[chosen])
+    cells = np.select([state == 2, state == 1], [100, 0], -1).astype(np.int8)
+    return cells, (x_min * leaves.resolution, y_min * leaves.resolution)
