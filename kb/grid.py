@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -449,7 +450,10 @@ def _read_image(data: bytes) -> np.ndarray:
         from PIL import Image
 
         try:
-            image = Image.open(io.BytesIO(data), formats=["PNG"])
+            with warnings.catch_warnings():
+                # Pillow warns from 89 M pixels; our own, lower cap is checked just below.
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                image = Image.open(io.BytesIO(data), formats=["PNG"])
             _check_pixels(*image.size)
             if image.mode not in ("L", "RGB"):
                 raise BadInput(f"map PNG must be 8-bit greyscale or RGB, got mode {image.mode}",
@@ -457,7 +461,10 @@ def _read_image(data: bytes) -> np.ndarray:
             pixels = np.asarray(image, dtype=np.float64)
         except BadInput:
             raise
-        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as error:
+        except Image.DecompressionBombError as error:
+            raise BadInput(f"map PNG has more pixels than the {MAX_GRID_CELLS} this service "
+                           f"reads: {error}", code="grid_too_large") from None
+        except (OSError, SyntaxError, ValueError) as error:
             raise BadInput(f"map PNG does not decode: {error}", code="bad_map") from None
         return pixels.mean(axis=2) if pixels.ndim == 3 else pixels
     raise BadInput("map image must be a binary PGM (P5) or a PNG", code="bad_map")
