@@ -330,6 +330,37 @@ def to_png(grid: OccupancyGrid) -> bytes:
     return out.getvalue()
 
 
+#: Colour of a cell occupied only in the navigation map: an obstacle the laser cannot see.
+HIDDEN_OBSTACLE_RGB = (217, 45, 32)
+
+
+def difference_png(localization: OccupancyGrid, navigation: OccupancyGrid) -> tuple[bytes, int]:
+    """The navigation map as a colour PNG with the cells only it has occupied in red, and
+    how many there are: obstacles such as table tops that the laser's slice misses.
+
+    Both grids must come from the same OctoMap (same shape, resolution and origin).
+
+    Raises
+    ------
+    BadInput
+        The grids do not cover the same cells.
+    """
+    if (localization.cells.shape != navigation.cells.shape or localization.resolution != navigation.resolution
+            or tuple(localization.origin) != tuple(navigation.origin)):
+        raise BadInput("the localization and navigation maps do not cover the same cells: "
+                       f"{localization.cells.shape} at {localization.origin} vs "
+                       f"{navigation.cells.shape} at {navigation.origin}")
+    from PIL import Image
+
+    grey = _pixels(navigation)
+    rgb = np.repeat(grey[:, :, None], 3, axis=2)
+    hidden = ((navigation.cells == OCCUPIED) & (localization.cells != OCCUPIED))[::-1]
+    rgb[hidden] = HIDDEN_OBSTACLE_RGB
+    out = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb), mode="RGB").save(out, format="PNG")
+    return out.getvalue(), int(hidden.sum())
+
+
 def to_yaml(grid: OccupancyGrid, image_name: str) -> bytes:
     """The ``map_server`` YAML for the grid's image ``image_name`` (a basename).
 

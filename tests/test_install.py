@@ -41,6 +41,7 @@ def test_the_wheel_carries_the_ontologies_and_queries(installed):
     assert "ontologies/roboearth-service.ttl" in names
     assert "queries/environments.rq" in names
     assert "server/templates/home.html" in names
+    assert "server/static/vendor/codemirror/codemirror.js" in names
 
 
 def _free_port() -> int:
@@ -66,7 +67,7 @@ def test_the_installed_service_serves_from_another_directory(installed, tmp_path
     try:
         examples = _get_when_up(f"http://127.0.0.1:{port}/sparql/examples")
         assert b"environments" in examples
-        assert b"0 environments" in _get_when_up(f"http://127.0.0.1:{port}/")
+        assert b"<strong>0</strong> environments" in _get_when_up(f"http://127.0.0.1:{port}/")
     finally:
         server.terminate()
         server.wait(timeout=10)

@@ -28,7 +28,7 @@ def test_the_named_queries_are_listed(client):
 def test_the_home_page_counts_what_is_stored(client):
     response = client.get("/")
     assert response.status_code == 200
-    assert b"0 environments" in response.data
+    assert b"<strong>0</strong> environments" in response.data
 
 
 def test_settings_come_from_the_config_over_the_environment(tmp_path, monkeypatch):

@@ -172,8 +172,8 @@ def test_a_hostile_laser_name_is_an_error_not_a_query(stocked):
 def test_an_attached_srdl_is_stored_so_the_next_request_can_name_it(stocked):
     from kb.urdf import urdf_to_srdl
 
-    srdl = urdf_to_srdl(mobile_robot_urdf("tall", 0.4, 1.8))
-    answer = ask(stocked, environment="room", srdl=srdl.decode() if isinstance(srdl, bytes) else srdl)
+    srdl, _ = urdf_to_srdl(mobile_robot_urdf("tall", 0.4, 1.8))
+    answer = ask(stocked, environment="room", srdl=srdl.decode())
     uid = answer["robot"]
     assert answer["laser"]["height"] == pytest.approx(0.4)
     again = ask(stocked, environment="room", robot=uid)
@@ -186,7 +186,7 @@ def test_named_queries_list_an_environments_maps_with_their_robots_and_a_maps_pr
 
     maps = by_kind(ask(stocked, environment="room", robot="rover"))
     rows = stocked.run("environment-maps", environment=URIRef(stocked.iri("environments", "room")))
-    served = {str(row["kind"]): str(row["robots"]) for row in rows}
+    served = {str(row["kind"]): str(row.get("robots", "")) for row in rows}
     assert served["localization"] == stocked.iri("robots", "rover")
     assert served["octomap"] == ""
     provenance = stocked.run("map-provenance", map=URIRef(stocked.iri("maps", maps["navigation"]["id"])))
