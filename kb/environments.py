@@ -225,6 +225,8 @@ def environment_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
     if facts["octomap"]:
         octomap_id = knowledge_base.uid_of(facts["octomap"], "maps")
         octomap = next((m for m in maps if m["id"] == octomap_id), None)
+        if octomap is not None:
+            octomap = {**octomap, "extent": octomap_extent_of(knowledge_base, octomap_id)}
     return {**facts, "octomap": octomap, "maps": maps}
 
 
@@ -320,7 +322,7 @@ def octomap_extent_of(knowledge_base: KnowledgeBase, map_id: str) -> dict | None
     box = {}
     iri = URIRef(knowledge_base.iri("maps", map_id))
     for subject, predicate, obj in knowledge_base.run("graph", graph=iri):
-        if str(subject) == f"{iri}#extent":
+        if str(subject) == f"{iri}#extent" and predicate != RDF.type:
             box[predicate] = float(obj.toPython())
     if len(box) < 6:
         return None

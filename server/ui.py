@@ -6,8 +6,7 @@ from flask import Blueprint, Response, render_template, request, url_for
 from rdflib import URIRef
 from rdflib.namespace import RDFS
 
-from kb.environments import (description_graph, environment_record, list_environments,
-                             octomap_extent_of)
+from kb.environments import description_graph, environment_record, list_environments
 from kb.errors import BadInput, RoboEarthError
 from kb.grid import difference_png, read_map_server
 from kb.maps import map_file, read_map
@@ -53,7 +52,7 @@ def environments():
 @ui.get("/environments/<uid>")
 def environment(uid: str):
     record = environment_record(current_kb(), uid)
-    extent = octomap_extent_of(current_kb(), record["octomap"]["id"]) if record["octomap"] else None
+    extent = record["octomap"]["extent"] if record["octomap"] else None
     return render_template("environment.html", record=record, extent=extent, turtle=_turtle(record["iri"]))
 
 
