@@ -11,6 +11,8 @@ import hashlib
 import os
 import re
 import tempfile
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from kb.errors import CorruptData, NotFound
@@ -32,6 +34,20 @@ class BlobStore:
 
     def put(self, data: bytes) -> str:
         """Store ``data`` (a no-op if already there) and return its sha256."""
+        return self.put_many([data])[0]
+
+    def put_many(self, items: Sequence[bytes]) -> list[str]:
+        """Store several blobs and return their sha256s, in order.
+
+        Their fsyncs run in parallel: each waits on the disk, and a map's files are
+        written together before its graph is committed.
+        """
+        if len(items) == 1:
+            return [self._put(items[0])]
+        with ThreadPoolExecutor(max_workers=min(len(items), 4)) as pool:
+            return list(pool.map(self._put, items))
+
+    def _put(self, data: bytes) -> str:
         digest = sha256_hex(data)
         path = self.path(digest)
         if path.exists():

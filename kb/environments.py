@@ -21,7 +21,7 @@ from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.grid import read_map_server, to_pgm, to_png, to_yaml
 from kb.maps import (content_map_id, double, file_triples, integer, map_header, now_literal,
-                     read_map, store_file)
+                     read_map, store_file, store_files)
 from kb.octomap import OctoMap, read_octomap
 from kb.robots import description_format
 from kb.srdl import parse_srdl
@@ -296,9 +296,8 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
     pgm = to_pgm(grid)
     map_id = content_map_id("occupancy", facts["iri"], pgm, repr(grid.resolution), repr(grid.origin))
     image_name = f"{map_id}.pgm"
-    files = [store_file(knowledge_base, "pgm", pgm, image_name),
-             store_file(knowledge_base, "png", to_png(grid), f"{map_id}.png"),
-             store_file(knowledge_base, "yaml", to_yaml(grid, image_name), f"{map_id}.yaml")]
+    files = store_files(knowledge_base, [("pgm", pgm, image_name), ("png", to_png(grid), f"{map_id}.png"),
+                                         ("yaml", to_yaml(grid, image_name), f"{map_id}.yaml")])
     iri = URIRef(knowledge_base.iri("maps", map_id))
     rows, cols = grid.cells.shape
     graph = map_header(knowledge_base, map_id, "occupancy", facts["iri"]) + [

@@ -102,8 +102,14 @@ class StoredFile:
 
 def store_file(knowledge_base: KnowledgeBase, role: str, data: bytes, file_name: str) -> StoredFile:
     """Write ``data`` as a blob (before any graph names it) and describe it."""
-    digest = knowledge_base.blobs.put(data)
-    return StoredFile(role, digest, len(data), MEDIA_TYPES[role], file_name)
+    return store_files(knowledge_base, [(role, data, file_name)])[0]
+
+
+def store_files(knowledge_base: KnowledgeBase, files: list[tuple[str, bytes, str]]) -> list[StoredFile]:
+    """Write several ``(role, data, file name)`` as blobs at once and describe them."""
+    digests = knowledge_base.blobs.put_many([data for _, data, _ in files])
+    return [StoredFile(role, digest, len(data), MEDIA_TYPES[role], name)
+            for (role, data, name), digest in zip(files, digests)]
 
 
 def file_triples(map_iri: URIRef, stored: StoredFile) -> list[Triple]:

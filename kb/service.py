@@ -30,7 +30,7 @@ from kb.grid import band_layers, layer_index, project_layers, to_pgm, to_png, to
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.maps import (MapRecord, double, file_triples, generated_map_id, integer, map_header,
-                     now_literal, read_map, software_agent, store_file)
+                     now_literal, read_map, software_agent, store_files)
 from kb.octomap import OctoMap, read_octomap
 from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists, robot_info,
                        stored_robot_info)
@@ -271,9 +271,9 @@ class MapService:
         image_name = f"{planned.map_id}.pgm"
         # Blobs first, then the graph in one transaction: a crash in between leaves an
         # unreferenced file, never a map that points at nothing.
-        files = [store_file(self.kb, "pgm", to_pgm(grid), image_name),
-                 store_file(self.kb, "png", to_png(grid), f"{planned.map_id}.png"),
-                 store_file(self.kb, "yaml", to_yaml(grid, image_name), f"{planned.map_id}.yaml")]
+        files = store_files(self.kb, [("pgm", to_pgm(grid), image_name),
+                                      ("png", to_png(grid), f"{planned.map_id}.png"),
+                                      ("yaml", to_yaml(grid, image_name), f"{planned.map_id}.yaml")])
         iri = URIRef(self.kb.iri("maps", planned.map_id))
         resolution = octomap.resolution
         activity = URIRef(f"{iri}#generation")
