@@ -4,14 +4,17 @@ the named queries. The command line, the API and the web pages all call it."""
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from kb.blobs import BlobStore
 from kb.errors import BadInput, NotFound
 from kb.queries import NamedQuery, load_named_queries
+from kb.query_workers import QueryJob, QueryWorkerPool
+from kb.results import Answer, negotiate
 from kb.settings import Settings
-from kb.store import Binding, GraphStore, OxigraphStore, QueryResult
+from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, looks_like_update
 
 #: Resource kinds and the IRI path segment each is minted under.
 RESOURCE_KINDS = ("environments", "robots", "maps")
@@ -58,6 +61,8 @@ class KnowledgeBase:
             self.store = OxigraphStore(data / "store")
         self.blobs = BlobStore(data / "blobs")
         self.queries: dict[str, NamedQuery] = load_named_queries()
+        self._query_workers: QueryWorkerPool | None = None
+        self._query_workers_lock = threading.Lock()
 
     # -- IRIs -------------------------------------------------------------------------
 
@@ -101,5 +106,62 @@ class KnowledgeBase:
             time_limit=self.settings.query_time_limit,
             default_graphs=default_graphs, named_graphs=named_graphs)
 
+    def public_answer(self, text: str, *, accept: str | None = None, format_hints: Iterable[str] = (),
+                      default_graphs: Sequence[str] | None = None,
+                      named_graphs: Sequence[str] | None = None) -> Answer:
+        """Answer a caller's SPARQL query read-only, serialised as the caller prefers.
+
+        ``accept`` is the ``Accept`` header and ``format_hints`` the values of any
+        ``format`` / ``output`` / ``results`` parameters (see :func:`kb.results.negotiate`).
+        ``default_graphs`` / ``named_graphs`` are the protocol's dataset; with neither,
+        the default graph is the union of all graphs (or the query's own ``FROM``).
+
+        On the on-disk store the query runs in a worker process that is killed at the
+        time limit (:mod:`kb.query_workers`), so even an aggregate is really stopped. On
+        the in-memory store (tests) or with ``query_workers = 0`` it runs in the calling
+        thread, and the time limit is only checked as the answer is written.
+
+        Raises
+        ------
+        BadInput
+            Empty query, an update, a syntax error, a bad graph IRI, too many rows.
+        NotAcceptable
+            No format the caller accepts fits the answer.
+        QueryTimeout
+            The time limit passed; the work has been stopped.
+        """
+        if not isinstance(text, str) or not text.strip():
+            raise BadInput("the query is empty", code="empty_query")
+        if looks_like_update(text):
+            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
+                           code="update_refused")
+        formats = negotiate(accept, format_hints)
+        limits = {"row_limit": self.settings.query_row_limit,
+                  "time_limit": self.settings.query_time_limit}
+        workers = self._worker_pool()
+        if workers is None:
+            return self.store.answer(text, formats=formats, default_graphs=default_graphs,
+                                     named_graphs=named_graphs, **limits)
+        return workers.answer(QueryJob(
+            text=text, formats=formats,
+            default_graphs=None if default_graphs is None else tuple(default_graphs),
+            named_graphs=None if named_graphs is None else tuple(named_graphs),
+            generation=self.store.generation_for_readers(), **limits))
+
+    def _worker_pool(self) -> QueryWorkerPool | None:
+        """The query workers, started on first use; ``None`` when queries run in-thread."""
+        path = getattr(self.store, "path", None)
+        if self.settings.query_workers == 0 or path is None or not isinstance(self.store, OxigraphStore):
+            return None
+        with self._query_workers_lock:
+            if self._query_workers is None:
+                self._query_workers = QueryWorkerPool(path, self.settings.query_workers)
+            return self._query_workers
+
     def close(self) -> None:
+        """End the query workers, then release the store."""
+        with self._query_workers_lock:
+            workers, self._query_workers = self._query_workers, None
+        if workers is not None:
+            workers.close()
         self.store.close()

@@ -44,6 +44,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise ValueError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def _probability(text: str) -> float:
     value = float(text)
     if not 0.0 < value < 1.0:
@@ -73,6 +80,10 @@ SETTINGS: tuple[Setting, ...] = (
             "Seconds a public SPARQL query may run before it is stopped.", _positive_float),
     Setting("query_row_limit", 10000,
             "Most result rows (or triples) a public SPARQL query may return.", _positive_int),
+    Setting("query_workers", 4,
+            "Worker processes that run public SPARQL queries on the on-disk store, each "
+            "killed and replaced when a query passes the time limit; 0 runs queries in the "
+            "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("occupancy_threshold", 0.5,

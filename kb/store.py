@@ -12,7 +12,9 @@ Terms crossing the interface are rdflib's (:class:`~rdflib.URIRef`,
 
 from __future__ import annotations
 
+import itertools
 import re
+import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,6 +25,7 @@ import pyoxigraph as ox
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
+from kb.results import BY_NAME, GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 
 Term = Union[URIRef, BNode, Literal]
 Triple = tuple[Term, Term, Term]
@@ -72,6 +75,11 @@ class GraphStore(Protocol):
     def update(self, text: str) -> None:
         """Run a SPARQL Update as one transaction."""
 
+    def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
+               default_graphs: Sequence[str] | None = None,
+               named_graphs: Sequence[str] | None = None) -> Answer:
+        """Run a public read-only query and serialise its answer (see :meth:`OxigraphStore.answer`)."""
+
     def graph_names(self) -> list[str]:
         """The IRIs of all named graphs."""
 
@@ -99,6 +107,29 @@ def looks_like_update(text: str) -> bool:
     return bool(_UPDATE_KEYWORDS.match(rest))
 
 
+# IRIs, long and short strings, comments: the parts of a query where a keyword is not one.
+_NOT_SYNTAX = re.compile(
+    r"<[^<>\"{}|^`\\\s]*>"
+    r"|'''(?:[^\\]|\\.)*?'''"
+    r'|"""(?:[^\\]|\\.)*?"""'
+    r"|'(?:[^'\\\n]|\\.)*'"
+    r'|"(?:[^"\\\n]|\\.)*"'
+    r"|#[^\n]*", re.DOTALL)
+_SERVICE = re.compile(r"\bSERVICE\b", re.IGNORECASE)
+_FROM = re.compile(r"\bFROM\b", re.IGNORECASE)
+
+
+def calls_a_service(text: str) -> bool:
+    """True if ``text`` uses ``SERVICE``: Oxigraph would fetch the remote endpoint, so a
+    public query could make the server send HTTP requests anywhere."""
+    return bool(_SERVICE.search(_NOT_SYNTAX.sub(" ", text)))
+
+
+def states_its_dataset(text: str) -> bool:
+    """True if ``text`` has ``FROM`` or ``FROM NAMED`` clauses (the only use of ``FROM``)."""
+    return bool(_FROM.search(_NOT_SYNTAX.sub(" ", text)))
+
+
 class OxigraphStore:
     """:class:`GraphStore` over a pyoxigraph ``Store``, on disk or in memory.
 
@@ -107,12 +138,26 @@ class OxigraphStore:
     path:
         Directory of the on-disk store (created if needed), or ``None`` for a store
         in memory. pyoxigraph's on-disk store admits one writing process.
+    read_only:
+        Open the on-disk store at ``path`` for reading only, beside the process that
+        writes it (the endpoint's query workers do). Such a handle is a snapshot: it sees
+        the commits made before it was opened, so a reader calls :meth:`reopen` when
+        :attr:`generation` of the writer has moved.
     """
 
-    def __init__(self, path: str | Path | None = None) -> None:
+    def __init__(self, path: str | Path | None = None, *, read_only: bool = False) -> None:
         self.path = None if path is None else Path(path)
+        self.read_only = read_only
+        self._writes = itertools.count(1)
+        self._generation = 0
+        self._flushed_generation = -1  # -1: the log may hold a previous process's writes
+        self._flush_lock = threading.Lock()
         if self.path is None:
+            if read_only:
+                raise ValueError("a read-only store needs the path of an on-disk store")
             self._store = ox.Store()
+        elif read_only:
+            self._store = self._open_read_only()
         else:
             self.path.mkdir(parents=True, exist_ok=True)
             try:
@@ -121,12 +166,56 @@ class OxigraphStore:
                 raise RoboEarthError(f"cannot open the store in {self.path}: {error}",
                                      code="store_unavailable") from None
 
+    def _open_read_only(self):
+        try:
+            return ox.Store.read_only(str(self.path))
+        except OSError as error:
+            raise RoboEarthError(f"cannot open the store in {self.path} for reading: {error}",
+                                 code="store_unavailable") from None
+
+    def reopen(self) -> None:
+        """Open a read-only handle again, so that it sees every commit made until now."""
+        if not self.read_only:
+            raise ValueError("only a read-only store is reopened")
+        self._store = self._open_read_only()
+
+    @property
+    def generation(self) -> int:
+        """A number that changes after every write through this object (0 before any).
+
+        pyoxigraph admits one writing process, so in the server this counts every commit;
+        query workers compare it with the one their read-only snapshot was opened at.
+        """
+        return self._generation
+
+    def generation_for_readers(self) -> int:
+        """Make every write so far cheap for a read-only handle to see; return :attr:`generation`.
+
+        A read-only handle replays the write-ahead log when it opens, which takes seconds
+        after a large import (4.6 s for 200,000 triples here) and milliseconds after a
+        flush. So the first query after a write flushes the writer's buffers, once per
+        generation, instead of every worker replaying them.
+        """
+        generation = self._generation
+        if self.path is not None and not self.read_only and self._flushed_generation != generation:
+            with self._flush_lock:
+                if self._flushed_generation != generation:
+                    self._store.flush()
+                    self._flushed_generation = generation
+        return generation
+
+    def _wrote(self) -> None:
+        # next() of an itertools.count is atomic under the GIL: concurrent writers
+        # never hand out the same generation.
+        self._generation = next(self._writes)
+
     # -- writes ---------------------------------------------------------------------
 
     def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
         target = _named_node(graph)
         quads = [ox.Quad(*_triple_to_ox(triple), target) for triple in triples]
         self._store.extend(quads)
+        self._wrote()
 
     def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
         target = _named_node(graph)
@@ -136,16 +225,20 @@ class OxigraphStore:
         data = ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
                             format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
         self._store.update(f"DROP SILENT GRAPH {target} ; INSERT DATA {{ GRAPH {target} {{\n{data}\n}} }}")
+        self._wrote()
 
     def drop_graph(self, graph: str) -> None:
         target = _named_node(graph)
         self._store.update(f"DROP SILENT GRAPH {target}")
+        self._wrote()
 
     def update(self, text: str) -> None:
         try:
             self._store.update(text)
         except SyntaxError as error:
             raise BadInput(f"SPARQL Update syntax error: {error}", code="sparql_syntax") from None
+        finally:
+            self._wrote()
 
     # -- reads ----------------------------------------------------------------------
 
@@ -179,6 +272,81 @@ class OxigraphStore:
         result = self._execute(text, None, union_default_graph, default_graphs, named_graphs)
         return _collect(result, limit=row_limit, deadline=deadline)
 
+    def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
+               default_graphs: Sequence[str] | None = None,
+               named_graphs: Sequence[str] | None = None) -> Answer:
+        """Run a public, read-only query and serialise its answer with Oxigraph's writers.
+
+        ``formats`` names the format for each kind of answer (see :func:`kb.results.negotiate`).
+        With no dataset given, the default graph is the union of all graphs; a given
+        ``default_graphs`` / ``named_graphs`` replaces the query's own ``FROM`` clauses.
+
+        The row limit is enforced inside the Rust serialiser: solutions are written as
+        TSV, and triples as N-Triples, whose every row is one line, to a buffer that counts
+        lines and stops the evaluation once there are too many; any other format is then
+        converted from that (lossless) text by Oxigraph's parser and writer. The time check
+        runs on every buffer write, so it too is cooperative: an aggregate that computes for
+        a minute before its first row is not stopped here (the query workers do that).
+
+        Raises
+        ------
+        BadInput
+            An update (``update_refused``), a syntax error (``sparql_syntax``, with the
+            parser's message), an invalid graph IRI (``bad_iri``), more than ``row_limit``
+            rows or triples (``too_many_rows``), or a failing evaluation (``query_failed``).
+        NotAcceptable
+            ``formats`` has no format for the kind of answer the query gives.
+        QueryTimeout
+            The answer was not written within ``time_limit`` seconds.
+        """
+        if looks_like_update(text):
+            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
+                           code="update_refused")
+        if calls_a_service(text):
+            raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
+                           code="service_refused")
+        if named_graphs is not None and default_graphs is None:
+            # SPARQL 1.1 Protocol 2.1.4: a dataset given by the protocol is all there is;
+            # with named graphs only, the default graph is empty.
+            default_graphs = []
+        deadline = time.monotonic() + time_limit
+        # Without a dataset from the protocol or the query, the default graph is the union
+        # of all graphs; a query's own FROM clauses are honoured when the protocol gives none.
+        union = default_graphs is not None or not states_its_dataset(text)
+        try:
+            result = self._execute(text, None, union, default_graphs, named_graphs)
+        except OSError as error:
+            raise BadInput(f"the query failed: {error}", code="query_failed") from None
+        kind = GRAPH if isinstance(result, ox.QueryTriples) else SOLUTIONS
+        name = formats.get(kind)
+        if name is None:
+            raise not_acceptable_for(kind)
+        media_type = BY_NAME[name].media_type
+        try:
+            if isinstance(result, ox.QueryBoolean):
+                return Answer(result.serialize(format=_RESULTS_FORMATS[name]), media_type)
+            # The first TSV line is the header; N-Triples has none.
+            lines = _LineLimitedBuffer(row_limit + (kind == SOLUTIONS), deadline)
+            if kind == SOLUTIONS:
+                result.serialize(output=lines, format=ox.QueryResultsFormat.TSV)
+                body = lines.getvalue()
+                if name != "tsv":
+                    body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
+                        format=_RESULTS_FORMATS[name])
+            else:
+                result.serialize(output=lines, format=ox.RdfFormat.N_TRIPLES)
+                body = lines.getvalue()
+                if name != "ntriples":
+                    body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
+        except _TooManyLines:
+            raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                           code="too_many_rows") from None
+        except _PastDeadline:
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except (OSError, ValueError) as error:
+            raise BadInput(f"the query failed: {error}", code="query_failed") from None
+        return Answer(body or b"", media_type)
+
     def graph_names(self) -> list[str]:
         return [node.value for node in self._store.named_graphs() if isinstance(node, ox.NamedNode)]
 
@@ -202,6 +370,47 @@ class OxigraphStore:
             return self._store.query(text, **options)
         except SyntaxError as error:
             raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
+
+
+_RESULTS_FORMATS = {"json": ox.QueryResultsFormat.JSON, "xml": ox.QueryResultsFormat.XML,
+                    "csv": ox.QueryResultsFormat.CSV, "tsv": ox.QueryResultsFormat.TSV}
+_RDF_FORMATS = {"turtle": ox.RdfFormat.TURTLE, "ntriples": ox.RdfFormat.N_TRIPLES,
+                "rdfxml": ox.RdfFormat.RDF_XML, "jsonld": ox.RdfFormat.JSON_LD}
+
+
+class _TooManyLines(Exception):
+    pass
+
+
+class _PastDeadline(Exception):
+    pass
+
+
+class _LineLimitedBuffer:
+    """A binary sink for Oxigraph's writers that refuses more than ``max_lines`` lines
+    or any write after ``deadline``; raising from ``write`` stops the evaluation."""
+
+    def __init__(self, max_lines: int, deadline: float) -> None:
+        self._chunks: list[bytes] = []
+        self._lines = 0
+        self._max_lines = max_lines
+        self._deadline = deadline
+
+    def write(self, chunk) -> int:
+        chunk = bytes(chunk)
+        self._lines += chunk.count(b"\n")
+        if self._lines > self._max_lines:
+            raise _TooManyLines()
+        if time.monotonic() > self._deadline:
+            raise _PastDeadline()
+        self._chunks.append(chunk)
+        return len(chunk)
+
+    def flush(self) -> None:
+        pass
+
+    def getvalue(self) -> bytes:
+        return b"".join(self._chunks)
 
 
 def _collect(result, *, limit: int | None, deadline: float | None) -> QueryResult:

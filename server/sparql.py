@@ -1,12 +1,102 @@
-"""The SPARQL endpoint and the list of named queries."""
+"""The SPARQL endpoint (SPARQL 1.1 Protocol, queries only) and the list of named queries.
+
+This module only reads the protocol's request forms; running, limiting and serialising
+the query is :meth:`kb.knowledge.KnowledgeBase.public_answer`'s job.
+"""
 
 from __future__ import annotations
 
-from flask import Blueprint, jsonify
+from flask import Blueprint, Response, jsonify, request
+from werkzeug.datastructures import MultiDict
 
+from kb.errors import BadInput, UnsupportedMediaType
 from server.app import current_kb
 
 sparql = Blueprint("sparql", __name__, url_prefix="/sparql")
+
+_FORM = "application/x-www-form-urlencoded"
+_QUERY = "application/sparql-query"
+_UPDATE = "application/sparql-update"
+
+#: Parameters some clients add to name the result format (SPARQLWrapper sends all three).
+_FORMAT_PARAMETERS = ("format", "output", "results")
+
+_READ_ONLY = "SPARQL Update is not accepted: this endpoint is read-only"
+
+
+@sparql.route("", methods=["GET", "POST"])
+@sparql.route("/", methods=["GET", "POST"])
+def endpoint():
+    """Answer one SPARQL query given by ``GET ?query=``, a form ``POST`` or a direct ``POST``.
+
+    Flask answers other methods with 405 and an ``Allow`` header.
+    """
+    parameters, text = _read_request()
+    if "update" in parameters:
+        raise BadInput(_READ_ONLY, code="update_refused")
+    answer = current_kb().public_answer(
+        text,
+        accept=request.headers.get("Accept"),
+        format_hints=[value for name in _FORMAT_PARAMETERS for value in parameters.getlist(name)],
+        default_graphs=parameters.getlist("default-graph-uri") or None,
+        named_graphs=parameters.getlist("named-graph-uri") or None)
+    content_type = answer.media_type
+    if content_type.startswith("text/"):
+        content_type += "; charset=utf-8"
+    response = Response(answer.body, status=200, content_type=content_type)
+    response.vary.add("Accept")
+    return response
+
+
+def _read_request() -> tuple[MultiDict, str]:
+    """The request's parameters and its one query text.
+
+    Raises
+    ------
+    BadInput
+        No query, more than one, an update body, or a body that is not UTF-8.
+    UnsupportedMediaType
+        A ``POST`` whose body is neither a form nor ``application/sparql-query``.
+    """
+    if request.method == "GET":
+        parameters = MultiDict(request.args)
+        return parameters, _one_query(parameters)
+    media_type = request.mimetype
+    if media_type == _FORM:
+        # The protocol's test suite puts default-graph-uri in the URL of a form POST too.
+        parameters = MultiDict(request.args)
+        for name, values in request.form.lists():
+            parameters.setlist(name, parameters.getlist(name) + values)
+        if "update" in parameters:
+            raise BadInput(_READ_ONLY, code="update_refused")
+        return parameters, _one_query(parameters)
+    if media_type == _UPDATE:
+        raise BadInput(_READ_ONLY, code="update_refused")
+    if media_type == _QUERY:
+        charset = request.mimetype_params.get("charset", "utf-8").lower()
+        if charset not in ("utf-8", "utf8"):
+            raise UnsupportedMediaType(f"{_QUERY} must be UTF-8, not {charset}", code="bad_charset")
+        try:
+            text = request.get_data(cache=False).decode("utf-8")
+        except UnicodeDecodeError as error:
+            raise BadInput(f"the query is not valid UTF-8: {error}", code="bad_encoding") from None
+        parameters = MultiDict(request.args)
+        if "query" in parameters:
+            raise BadInput("give the query either in the body or as ?query=, not both",
+                           code="multiple_queries")
+        return parameters, text
+    raise UnsupportedMediaType(
+        f"POST a query as {_FORM} (query=...) or as {_QUERY}, not as {media_type or 'an untyped body'}")
+
+
+def _one_query(parameters: MultiDict) -> str:
+    queries = parameters.getlist("query")
+    if not queries:
+        raise BadInput("no query: pass it as ?query=..., as a form field 'query', or POST it "
+                       f"as {_QUERY}", code="missing_query")
+    if len(queries) > 1:
+        raise BadInput(f"exactly one query per request, got {len(queries)}", code="multiple_queries")
+    return queries[0]
 
 
 @sparql.get("/examples")

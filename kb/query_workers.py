@@ -1,0 +1,297 @@
+"""Public SPARQL queries in worker processes that can be ended.
+
+pyoxigraph has no query timeout, and it computes an aggregate (``COUNT``, ``GROUP BY``,
+``ORDER BY``) before it yields the first row, so a check between rows cannot stop such a
+query: the thread would run on for as long as the query does. Here each query runs in a
+separate process that holds its own read-only handle on the on-disk store; the server
+waits for the answer at most the time limit and, past it, kills the process (SIGKILL),
+which really ends the work and gives its memory back, and starts a fresh one.
+
+Workers are plain ``python -m kb.query_workers STORE GENERATION`` subprocesses (no
+``fork`` of the threaded server, no re-import of the server's ``__main__``), spoken to
+over their stdin and stdout with length-prefixed pickles of plain data: only this module
+sends them, to processes it started itself. A read-only pyoxigraph handle is a snapshot
+taken when it is opened, so every job carries the writer's :attr:`OxigraphStore.generation`
+and a worker reopens its handle (a few milliseconds) when that has moved: a query sees
+every write that finished before it was sent.
+
+The pool is started on the first query, not with the server, and :meth:`close` ends every
+worker. The in-memory store cannot be shared with another process; the knowledge base
+then runs queries in its own threads with only the cooperative limit (see
+:meth:`kb.knowledge.KnowledgeBase.public_answer`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import select
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import kb.errors
+from kb.errors import QueryTimeout, RoboEarthError
+from kb.results import Answer, Negotiated
+
+log = logging.getLogger(__name__)
+
+_HEADER = struct.Struct("!Q")
+
+#: Seconds a worker gets, past the time limit, to report its own cooperative timeout
+#: before it is killed.
+_GRACE = 0.2
+
+
+@dataclass(frozen=True)
+class QueryJob:
+    """One public query, as plain data a worker can unpickle without the server."""
+
+    text: str
+    formats: Negotiated
+    row_limit: int
+    time_limit: float
+    default_graphs: tuple[str, ...] | None
+    named_graphs: tuple[str, ...] | None
+    generation: int
+
+
+class QueryWorkerPool:
+    """At most ``size`` worker processes answering queries on the store at ``store_path``.
+
+    Thread-safe: each request thread takes an idle worker (or starts one, up to ``size``),
+    hands it the job and waits for its answer until the job's time limit.
+    """
+
+    def __init__(self, store_path: str | Path, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"a query worker pool needs at least one worker, got {size}")
+        self.store_path = Path(store_path)
+        self.size = size
+        self._idle: deque[_Worker] = deque()
+        self._all: set[_Worker] = set()
+        self._changed = threading.Condition()
+        self._closed = False
+        self.killed = 0  #: workers ended for running past the time limit (for tests, figures)
+
+    def answer(self, job: QueryJob) -> Answer:
+        """The serialised answer to ``job``, within ``job.time_limit`` seconds.
+
+        Raises
+        ------
+        QueryTimeout
+            No worker became free, or the worker did not answer, within the time limit;
+            a worker that did not answer has been killed.
+        RoboEarthError
+            Whatever the store raised for the query (``BadInput``, ``NotAcceptable`` ...),
+            re-raised here with its class, code and message.
+        """
+        deadline = time.monotonic() + job.time_limit
+        worker = self._take(deadline, job.generation)
+        try:
+            worker.send(job)
+            reply = worker.receive(deadline + _GRACE)
+        except BaseException:
+            self._discard(worker, job.generation)
+            raise
+        if reply is None:
+            self._discard(worker, job.generation)
+            with self._changed:
+                self.killed += 1
+            raise QueryTimeout(f"the query ran past the time limit of {job.time_limit:g} s "
+                               "and was stopped")
+        self._give_back(worker)
+        status, *values = reply
+        if status == "ok":
+            body, media_type = values
+            return Answer(body, media_type)
+        class_name, code, message = values
+        error_class = getattr(kb.errors, class_name, RoboEarthError)
+        if not (isinstance(error_class, type) and issubclass(error_class, RoboEarthError)):
+            error_class = RoboEarthError
+        raise error_class(message, code=code)
+
+    def worker_pids(self) -> list[int]:
+        """The process ids of the live workers (for tests and figures)."""
+        with self._changed:
+            return [worker.pid for worker in self._all]
+
+    def close(self) -> None:
+        """End every worker: idle ones are asked to exit, busy ones are killed."""
+        with self._changed:
+            self._closed = True
+            workers = list(self._all)
+            idle = set(self._idle)
+            self._all.clear()
+            self._idle.clear()
+            self._changed.notify_all()
+        for worker in workers:
+            worker.stop(kill=worker not in idle)
+
+    # -- the pool ---------------------------------------------------------------------
+
+    def _take(self, deadline: float, generation: int) -> _Worker:
+        with self._changed:
+            while True:
+                if self._closed:
+                    raise RoboEarthError("the knowledge base is closed", code="closed")
+                if self._idle:
+                    return self._idle.pop()
+                if len(self._all) < self.size:
+                    # Start the whole pool at once: spawning is cheap (the imports happen
+                    # in the children, in parallel), and a second query arriving while
+                    # the first runs should find a worker that is already warm.
+                    new = [_Worker.start(self.store_path, generation)
+                           for _ in range(self.size - len(self._all))]
+                    self._all.update(new)
+                    self._idle.extendleft(new[1:])
+                    return new[0]
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise QueryTimeout(f"all {self.size} query workers stayed busy past the time limit")
+                self._changed.wait(remaining)
+
+    def _give_back(self, worker: _Worker) -> None:
+        with self._changed:
+            if self._closed:
+                stop = True
+            else:
+                stop = False
+                self._idle.append(worker)  # most recently used is taken first: warm caches
+                self._changed.notify()
+        if stop:
+            worker.stop(kill=False)
+
+    def _discard(self, worker: _Worker, generation: int) -> None:
+        worker.stop(kill=True)
+        with self._changed:
+            self._all.discard(worker)
+            if not self._closed:
+                # Replace it at once, so the pool is warm again by the next query.
+                replacement = _Worker.start(self.store_path, generation)
+                self._all.add(replacement)
+                self._idle.appendleft(replacement)
+            self._changed.notify()
+
+
+class _Worker:
+    """One worker process and its two pipes."""
+
+    def __init__(self, process: subprocess.Popen) -> None:
+        self.process = process
+        self.pid = process.pid
+
+    @classmethod
+    def start(cls, store_path: Path, generation: int) -> _Worker:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "kb.query_workers", str(store_path), str(generation)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
+            env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [_ROOT, os.environ.get("PYTHONPATH")]))},
+            start_new_session=True)  # a Ctrl-C meant for the server is not the workers'
+        return cls(process)
+
+    def send(self, job: QueryJob) -> None:
+        _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def receive(self, deadline: float):
+        """The worker's reply, or ``None`` if none began to arrive before ``deadline``."""
+        remaining = deadline - time.monotonic()
+        ready, _, _ = select.select([self.process.stdout], [], [], max(remaining, 0.0))
+        if not ready:
+            return None
+        frame = _read_frame(self.process.stdout)
+        if frame is None:
+            raise RoboEarthError("a query worker ended without answering; see the server log",
+                                 code="query_worker_failed")
+        return pickle.loads(frame)
+
+    def stop(self, *, kill: bool) -> None:
+        if kill:
+            self.process.kill()
+        else:
+            try:
+                self.process.stdin.close()  # end of input: the worker exits
+            except OSError:
+                pass
+        try:
+            self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        for pipe in (self.process.stdin, self.process.stdout):
+            try:
+                pipe.close()
+            except OSError:
+                pass
+
+
+# The directory that holds the ``kb`` package, so that a worker imports the same code
+# as the server even when the server was started from elsewhere.
+_ROOT = str(Path(__file__).resolve().parent.parent)
+
+
+def _write_frame(pipe, payload: bytes) -> None:
+    pipe.write(_HEADER.pack(len(payload)) + payload)
+    pipe.flush()
+
+
+def _read_exactly(pipe, count: int) -> bytes | None:
+    chunks = []
+    while count:
+        chunk = pipe.read(count)
+        if not chunk:
+            return None
+        chunks.append(chunk)
+        count -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read_frame(pipe) -> bytes | None:
+    header = _read_exactly(pipe, _HEADER.size)
+    if header is None:
+        return None
+    (length,) = _HEADER.unpack(header)
+    return _read_exactly(pipe, length)
+
+
+# -- the worker process -----------------------------------------------------------------
+
+def _serve(store_path: str, generation: int) -> None:
+    from kb.store import OxigraphStore
+
+    # The protocol owns the real stdout; anything printed goes to stderr (the server's log).
+    replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb", buffering=0)
+    os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
+    jobs = os.fdopen(os.dup(sys.stdin.fileno()), "rb", buffering=0)
+
+    store = OxigraphStore(store_path, read_only=True)
+    opened_at = generation
+    while True:
+        frame = _read_frame(jobs)
+        if frame is None:
+            return
+        job: QueryJob = pickle.loads(frame)
+        try:
+            if job.generation != opened_at:
+                store.reopen()
+                opened_at = job.generation
+            answer = store.answer(job.text, formats=job.formats, row_limit=job.row_limit,
+                                  time_limit=job.time_limit,
+                                  default_graphs=job.default_graphs, named_graphs=job.named_graphs)
+            reply = ("ok", answer.body, answer.media_type)
+        except RoboEarthError as error:
+            reply = ("error", type(error).__name__, error.code, error.message)
+        except Exception as error:  # a bug: tell the caller, keep serving
+            log.exception("query worker failed")
+            reply = ("error", "RoboEarthError", "internal_error", f"the query worker failed: {error}")
+        _write_frame(replies, pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+if __name__ == "__main__":
+    _serve(sys.argv[1], int(sys.argv[2]))
