@@ -136,8 +136,10 @@ class KnowledgeBase:
             raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
                            code="update_refused")
         formats = negotiate(accept, format_hints)
+        # Relative IRIs resolve against the service's base (Protocol: "MAY be the endpoint").
         limits = {"row_limit": self.settings.query_row_limit,
-                  "time_limit": self.settings.query_time_limit}
+                  "time_limit": self.settings.query_time_limit,
+                  "base_iri": self.settings.base_iri}
         workers = self._worker_pool()
         if workers is None:
             return self.store.answer(text, formats=formats, default_graphs=default_graphs,

@@ -60,6 +60,7 @@ class QueryJob:
     default_graphs: tuple[str, ...] | None
     named_graphs: tuple[str, ...] | None
     generation: int
+    base_iri: str | None = None
 
 
 class QueryWorkerPool:
@@ -281,9 +282,13 @@ def _serve(store_path: str, generation: int) -> None:
             if job.generation != opened_at:
                 store.reopen()
                 opened_at = job.generation
-            answer = store.answer(job.text, formats=job.formats, row_limit=job.row_limit,
-                                  time_limit=job.time_limit,
-                                  default_graphs=job.default_graphs, named_graphs=job.named_graphs)
+            try:
+                answer = _answer(store, job)
+            except RuntimeError:
+                # A table file of this snapshot went away under it (see
+                # OxigraphStore._open_read_only): a fresh snapshot, and once more.
+                store.reopen()
+                answer = _answer(store, job)
             reply = ("ok", answer.body, answer.media_type)
         except RoboEarthError as error:
             reply = ("error", type(error).__name__, error.code, error.message)
@@ -291,6 +296,12 @@ def _serve(store_path: str, generation: int) -> None:
             log.exception("query worker failed")
             reply = ("error", "RoboEarthError", "internal_error", f"the query worker failed: {error}")
         _write_frame(replies, pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _answer(store, job: QueryJob) -> Answer:
+    return store.answer(job.text, formats=job.formats, row_limit=job.row_limit,
+                        time_limit=job.time_limit, default_graphs=job.default_graphs,
+                        named_graphs=job.named_graphs, base_iri=job.base_iri)
 
 
 if __name__ == "__main__":

@@ -130,20 +130,26 @@ def parse_accept(accept: str | None) -> list[tuple[str, float]]:
     return ranges
 
 
-def _quality(media_type: str, ranges: list[tuple[str, float]]) -> float:
-    # RFC 9110 12.5.1: the most specific matching range decides the quality.
-    kind = media_type.split("/")[0] + "/*"
-    for candidate in (media_type, kind, "*/*"):
-        qualities = [quality for media_range, quality in ranges if media_range == candidate]
-        if qualities:
-            return max(qualities)
+def _format_quality(candidate: ResultFormat, ranges: list[tuple[str, float]]) -> float:
+    # RFC 9110 12.5.1: the most specific matching range decides. A range naming the
+    # canonical type comes first, then one naming an alias; wildcards only speak for the
+    # canonical type, so "text/*" means CSV, not JSON by way of text/javascript.
+    def named(media_type: str) -> list[float]:
+        return [quality for media_range, quality in ranges if media_range == media_type]
+
+    for media_type in candidate.media_types:
+        if named(media_type):
+            return max(named(media_type))
+    for wildcard in (candidate.media_type.split("/")[0] + "/*", "*/*"):
+        if named(wildcard):
+            return max(named(wildcard))
     return 0.0
 
 
 def _best(candidates: list[ResultFormat], ranges: list[tuple[str, float]]) -> str | None:
     best, best_quality = None, 0.0
     for candidate in candidates:  # in server order, so ties go to the earlier one
-        quality = max(_quality(media_type, ranges) for media_type in candidate.media_types)
+        quality = _format_quality(candidate, ranges)
         if quality > best_quality:
             best, best_quality = candidate, quality
     return best.name if best else None

@@ -77,7 +77,7 @@ class GraphStore(Protocol):
 
     def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
                default_graphs: Sequence[str] | None = None,
-               named_graphs: Sequence[str] | None = None) -> Answer:
+               named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
         """Run a public read-only query and serialise its answer (see :meth:`OxigraphStore.answer`)."""
 
     def graph_names(self) -> list[str]:
@@ -167,11 +167,17 @@ class OxigraphStore:
                                      code="store_unavailable") from None
 
     def _open_read_only(self):
-        try:
-            return ox.Store.read_only(str(self.path))
-        except OSError as error:
-            raise RoboEarthError(f"cannot open the store in {self.path} for reading: {error}",
-                                 code="store_unavailable") from None
+        # The writer may delete a table file (compaction) between the moment a reader
+        # reads the list of files and the moment it opens them: RocksDB then reports
+        # "Corruption ... No such file". The next attempt reads the new list.
+        for attempt in range(20):
+            try:
+                return ox.Store.read_only(str(self.path))
+            except (OSError, RuntimeError) as error:
+                failure = error
+                time.sleep(0.01 * (attempt + 1))
+        raise RoboEarthError(f"cannot open the store in {self.path} for reading: {failure}",
+                             code="store_unavailable")
 
     def reopen(self) -> None:
         """Open a read-only handle again, so that it sees every commit made until now."""
@@ -274,10 +280,11 @@ class OxigraphStore:
 
     def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
                default_graphs: Sequence[str] | None = None,
-               named_graphs: Sequence[str] | None = None) -> Answer:
+               named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
         """Run a public, read-only query and serialise its answer with Oxigraph's writers.
 
-        ``formats`` names the format for each kind of answer (see :func:`kb.results.negotiate`).
+        ``formats`` names the format for each kind of answer (see :func:`kb.results.negotiate`);
+        relative IRIs in the query are resolved against ``base_iri``.
         With no dataset given, the default graph is the union of all graphs; a given
         ``default_graphs`` / ``named_graphs`` replaces the query's own ``FROM`` clauses.
 
@@ -314,7 +321,7 @@ class OxigraphStore:
         # of all graphs; a query's own FROM clauses are honoured when the protocol gives none.
         union = default_graphs is not None or not states_its_dataset(text)
         try:
-            result = self._execute(text, None, union, default_graphs, named_graphs)
+            result = self._execute(text, None, union, default_graphs, named_graphs, base_iri)
         except OSError as error:
             raise BadInput(f"the query failed: {error}", code="query_failed") from None
         kind = GRAPH if isinstance(result, ox.QueryTriples) else SOLUTIONS
@@ -355,8 +362,10 @@ class OxigraphStore:
             self._store.flush()
         del self._store
 
-    def _execute(self, text, bindings, union_default_graph, default_graphs, named_graphs):
+    def _execute(self, text, bindings, union_default_graph, default_graphs, named_graphs, base_iri=None):
         options: dict = {}
+        if base_iri is not None:
+            options["base_iri"] = base_iri
         if default_graphs is not None:
             options["default_graph"] = [_named_node(g) for g in default_graphs]
         else:
