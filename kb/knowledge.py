@@ -9,7 +9,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from kb.blobs import BlobStore
-from kb.errors import BadInput, NotFound
+from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.queries import NamedQuery, load_named_queries
 from kb.query_workers import QueryJob, QueryWorkerPool
 from kb.results import Answer, negotiate
@@ -63,6 +63,7 @@ class KnowledgeBase:
         self.queries: dict[str, NamedQuery] = load_named_queries()
         self._query_workers: QueryWorkerPool | None = None
         self._query_workers_lock = threading.Lock()
+        self._closed = False
 
     # -- IRIs -------------------------------------------------------------------------
 
@@ -156,13 +157,18 @@ class KnowledgeBase:
         if self.settings.query_workers == 0 or path is None or not isinstance(self.store, OxigraphStore):
             return None
         with self._query_workers_lock:
+            if self._closed:
+                raise RoboEarthError("the knowledge base is closed", code="closed")
             if self._query_workers is None:
                 self._query_workers = QueryWorkerPool(path, self.settings.query_workers)
             return self._query_workers
 
     def close(self) -> None:
-        """End the query workers, then release the store."""
+        """End the query workers, then release the store. Closing twice does nothing."""
         with self._query_workers_lock:
+            if self._closed:
+                return
+            self._closed = True
             workers, self._query_workers = self._query_workers, None
         if workers is not None:
             workers.close()

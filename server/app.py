@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 from collections.abc import Mapping
 from typing import Any
 
@@ -40,6 +41,10 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     app = Flask(__name__)
     app.config.update(flask_keys)
     knowledge_base = ready if ready is not None else KnowledgeBase(Settings.load(setting_values))
+    if ready is None:
+        # A knowledge base made here is this process's to close: flush the store and end
+        # the query workers when the server exits (gunicorn's worker, `roboearth serve`).
+        atexit.register(knowledge_base.close)
     # Werkzeug refuses bodies over this before a view reads them (answered as 413).
     app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
     init_knowledge_base(app, knowledge_base)

@@ -30,6 +30,9 @@ def main() -> None:
 @click.option("--port", default=5000, show_default=True, type=int)
 def serve(data_dir: str | None, host: str, port: int) -> None:
     """Run the web service on its embedded on-disk store (one process, threads)."""
+    import signal
+    import sys
+
     from werkzeug.serving import run_simple
 
     from server.app import create_app
@@ -37,4 +40,7 @@ def serve(data_dir: str | None, host: str, port: int) -> None:
     config = {"data": data_dir} if data_dir else {}
     app = create_app(config)
     click.echo(f"serving {app.extensions['roboearth'].settings.data} on http://{host}:{port}/")
+    # SIGTERM (a service manager, a test) exits through Python, so the knowledge base is
+    # closed (see create_app) and its query workers end with the server.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))
     run_simple(host, port, app, threaded=True)

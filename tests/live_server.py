@@ -1,0 +1,128 @@
+"""A real server on loopback, as a subprocess, and the /proc figures the tests read from it.
+
+``roboearth serve`` (werkzeug, threads) or gunicorn with one process and threads, the way
+README says production runs. The server closes its knowledge base when it is stopped, so
+its query workers end with it; :func:`running_server` checks that they did.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from tests.conftest import REPOSITORY
+
+LAUNCHER = "import sys; from server.cli import main; sys.exit(main())"
+
+
+@dataclass
+class LiveServer:
+    url: str
+    process: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@contextmanager
+def running_server(data_dir: Path, log_path: Path, *, environment: Mapping[str, str] | None = None,
+                   gunicorn: bool = False, threads: int = 8) -> Iterator[LiveServer]:
+    """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers."""
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "ROBOEARTH_DATA": str(data_dir),
+           **(environment or {})}
+    if gunicorn:
+        command = [sys.executable, "-m", "gunicorn", "--workers", "1", "--threads", str(threads),
+                   "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
+                   "--graceful-timeout", "5", "server:create_app()"]
+    else:
+        command = [sys.executable, "-c", LAUNCHER, "serve", "--data", str(data_dir), "--port", str(port)]
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(command, cwd=REPOSITORY, env=env, stdout=log, stderr=subprocess.STDOUT)
+        server = LiveServer(f"http://127.0.0.1:{port}", process)
+        workers: set[int] = set()
+        try:
+            wait_until_up(server.url + "/healthz", process)
+            yield server
+            workers = set(descendants(process.pid))
+        finally:
+            process.terminate()
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [pid for pid in workers if alive(pid)]
+    assert not left, f"query workers {left} outlived the server; see {log_path}"
+
+
+def wait_until_up(url: str, process: subprocess.Popen, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        if process.poll() is not None:
+            raise RuntimeError(f"the server exited with {process.returncode} before answering")
+        try:
+            with urllib.request.urlopen(url, timeout=5) as response:
+                response.read()
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def descendants(pid: int) -> list[int]:
+    """The processes whose parent chain leads to ``pid`` (gunicorn's worker, query workers)."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            # The command name is in parentheses and may hold spaces; the ppid follows it.
+            parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [child for child, ppid in parents.items() if ppid == parent]
+        found.extend(children)
+        frontier.extend(children)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def rss_mib(pid: int) -> float:
+    """Resident memory of ``pid`` in MiB (0 if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
