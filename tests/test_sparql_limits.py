@@ -1,0 +1,197 @@
+"""Runaway queries are really stopped, and the server stays responsive while they run.
+
+Against gunicorn with one process and threads (how README says production runs), over
+200,000 stored triples, with a 2 s time limit: the issue's example aggregate (about 40 s
+uncut here) is answered with an error within the limit + 1 s; meanwhile a short query
+and /healthz answer within 100 ms; afterwards the server's memory is back near where it
+was, and the worker that ran the query is gone.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+
+import pytest
+from rdflib import Literal, URIRef
+
+from kb.knowledge import KnowledgeBase
+from kb.query_workers import QueryJob, QueryWorkerPool
+from kb.results import negotiate
+from kb.settings import Settings
+from tests.live_server import alive, descendants, rss_mib, running_server
+
+TIME_LIMIT = 2.0
+RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
+SHORT = ("SELECT ?map WHERE { GRAPH <http://localhost:5000/kb/maps/bulk-0007> "
+         "{ ?map ?p 3 } } LIMIT 3")
+# A cross product of five 100-value tables: 10^10 rows to count, no data needed.
+_HUNDRED = " ".join(str(n) for n in range(100))
+ENDLESS = ("SELECT (COUNT(*) AS ?c) WHERE { "
+           + " ".join(f"VALUES ?{v} {{ {_HUNDRED} }}" for v in "vwxyz") + " }")
+
+
+def _seed_200k(knowledge_base: KnowledgeBase) -> None:
+    # 200 map graphs of 1,000 triples; 5 predicates x 20 objects, so every (p, o) pair is
+    # shared by 2,000 triples and the runaway join has 4 * 10^8 rows to count.
+    predicates = [URIRef(f"http://www.roboearth.org/kb/mapservice#cell{n}") for n in range(5)]
+    objects = [Literal(n) for n in range(20)]
+    for number in range(200):
+        graph = knowledge_base.iri("maps", f"bulk-{number:04d}")
+        knowledge_base.store.add_to_graph(graph, [
+            (URIRef(f"{graph}#c{n}"), predicates[n % 5], objects[(n // 5) % 20]) for n in range(1000)])
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("limits")
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(root / "data")}, environ={}))
+    try:
+        _seed_200k(knowledge_base)
+    finally:
+        knowledge_base.close()
+    environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "2"}
+    with running_server(root / "data", root / "gunicorn.log", environment=environment,
+                        gunicorn=True) as live:
+        yield live
+
+
+def _get(url: str, timeout: float = 30.0) -> tuple[int, bytes, float]:
+    started = time.monotonic()
+    try:
+        with urllib.request.urlopen(url, timeout=timeout) as response:
+            return response.status, response.read(), time.monotonic() - started
+    except urllib.error.HTTPError as error:
+        return error.code, error.read(), time.monotonic() - started
+
+
+def _query_url(server, text: str) -> str:
+    return f"{server.url}/sparql?query={urllib.parse.quote(text)}"
+
+
+def _app_process(server) -> int:
+    """gunicorn's worker: the process that holds the knowledge base."""
+    (app,) = [pid for pid in descendants(server.pid) if _parent(pid) == server.pid]
+    return app
+
+
+def _parent(pid: int) -> int:
+    with open(f"/proc/{pid}/stat") as stat:
+        return int(stat.read().rsplit(")", 1)[1].split()[1])
+
+
+def _query_workers(server) -> list[int]:
+    return [pid for pid in descendants(server.pid) if _parent(pid) != server.pid]
+
+
+def _warm(server) -> None:
+    """Start the pool and let both workers finish importing (a cold one takes ~0.3 s)."""
+    status, body, _ = _get(_query_url(server, "SELECT (COUNT(*) AS ?c) WHERE { ?s ?p ?o }"))
+    assert status == 200 and b'"200000"' in body
+    deadline = time.monotonic() + 10
+    while len(_query_workers(server)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    for _ in range(4):
+        assert _get(_query_url(server, SHORT))[0] == 200
+
+
+def test_a_runaway_aggregate_is_stopped_and_the_server_stays_responsive(server):
+    _warm(server)
+    app = _app_process(server)
+    workers_before = _query_workers(server)
+    app_memory_before = rss_mib(app)
+    workers_memory_before = sum(rss_mib(pid) for pid in workers_before)
+
+    outcome = {}
+
+    def run_away():
+        outcome["status"], outcome["body"], outcome["elapsed"] = _get(_query_url(server, RUNAWAY))
+
+    runaway = threading.Thread(target=run_away)
+    runaway.start()
+    time.sleep(0.5)  # it is computing in a worker now
+    latencies = []
+    while len(latencies) < 16:
+        for url in (_query_url(server, SHORT), f"{server.url}/healthz"):
+            status, _, elapsed = _get(url)
+            assert status == 200
+            latencies.append(elapsed)
+        time.sleep(0.05)
+    assert runaway.is_alive(), "the runaway query finished before the other requests were measured"
+    runaway.join(timeout=30)
+
+    assert outcome["status"] == 503
+    assert json.loads(outcome["body"])["error"]["code"] == "query_timeout"
+    assert outcome["elapsed"] <= TIME_LIMIT + 1.0
+    assert max(latencies) < 0.1, latencies
+
+    # The worker that ran it was killed and replaced; memory is back.
+    time.sleep(1.5)
+    workers_after = _query_workers(server)
+    assert len(workers_after) == 2
+    killed = set(workers_before) - set(workers_after)
+    assert len(killed) == 1 and not any(alive(pid) for pid in killed)
+    assert rss_mib(app) < app_memory_before + 20
+    assert sum(rss_mib(pid) for pid in workers_after) < workers_memory_before + 30
+    # And the endpoint answers the next query normally.
+    assert _get(_query_url(server, SHORT))[0] == 200
+
+
+def test_every_worker_busy_with_runaways_is_a_timeout_not_a_hang(server):
+    _warm(server)
+    results = []
+    threads = [threading.Thread(target=lambda: results.append(_get(_query_url(server, RUNAWAY))))
+               for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=30)
+    assert sorted(status for status, _, _ in results) == [503, 503, 503]
+    assert max(elapsed for _, _, elapsed in results) <= TIME_LIMIT + 1.0
+    assert _get(f"{server.url}/healthz")[0] == 200
+
+
+# -- the pool itself, without HTTP ------------------------------------------------------
+
+def test_the_pool_kills_a_runaway_replaces_it_and_closes_cleanly(tmp_path):
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 1.0, "query_workers": 1}, environ={}))
+    try:
+        assert knowledge_base.public_answer("ASK {}").body == b'{"head":{},"boolean":true}'
+        pool = knowledge_base._worker_pool()
+        (first,) = pool.worker_pids()
+        started = time.monotonic()
+        with pytest.raises(Exception) as raised:
+            knowledge_base.public_answer(ENDLESS)
+        assert raised.value.code == "query_timeout"
+        assert time.monotonic() - started < 1.0 + 1.0
+        (second,) = pool.worker_pids()
+        assert second != first and not alive(first) and pool.killed == 1
+        assert knowledge_base.public_answer("ASK {}").media_type == "application/sparql-results+json"
+    finally:
+        knowledge_base.close()
+    assert not alive(second)
+
+
+def test_the_in_memory_store_answers_in_thread(knowledge_base):
+    assert knowledge_base._worker_pool() is None
+    assert knowledge_base.public_answer("ASK {}", accept="text/csv").body == b"true"
+
+
+def test_a_pool_refuses_work_after_close(tmp_path):
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path / "data")}, environ={}))
+    pool = QueryWorkerPool(knowledge_base.store.path, 1)
+    job = QueryJob("ASK {}", negotiate(None), 10, 5.0, None, None, knowledge_base.store.generation_for_readers())
+    try:
+        assert pool.answer(job).body.endswith(b"true}")
+    finally:
+        pool.close()
+        knowledge_base.close()
+    with pytest.raises(Exception) as raised:
+        pool.answer(job)
+    assert raised.value.code == "closed"
