@@ -98,6 +98,9 @@ class QueryWorkerPool:
         try:
             worker.send(job)
             reply = worker.receive(deadline + _GRACE)
+        except OSError as error:  # the worker died under us (killed by the kernel?)
+            self._discard(worker, job.generation)
+            raise RoboEarthError(f"a query worker failed: {error}", code="query_worker_failed") from None
         except BaseException:
             self._discard(worker, job.generation)
             raise

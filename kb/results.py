@@ -8,6 +8,7 @@ any ``format``-style parameter; the store then uses the one for the kind it gets
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -86,16 +87,24 @@ def negotiate(accept: str | None, hints: Iterable[str] = ()) -> Negotiated:
     NotAcceptable
         The client accepts no format of either kind.
     """
+    solutions, graph = _negotiate(accept, tuple(hints))
+    if solutions is None and graph is None:
+        raise NotAcceptable("none of the media types in Accept can be produced; use one of "
+                            + ", ".join(f.media_type for f in FORMATS))
+    return {SOLUTIONS: solutions, GRAPH: graph}
+
+
+@functools.lru_cache(maxsize=256)
+def _negotiate(accept: str | None, hints: tuple[str, ...]) -> tuple[str | None, str | None]:
+    # Clients send the same few Accept headers again and again; parsing one costs more
+    # than the short query it comes with.
     ranges = parse_accept(accept)
-    chosen: Negotiated = {}
+    chosen = []
     for kind in (SOLUTIONS, GRAPH):
         candidates = [f for f in FORMATS if f.kind == kind]
         hinted = _hinted(candidates, hints)
-        chosen[kind] = hinted.name if hinted else _best(candidates, ranges)
-    if chosen[SOLUTIONS] is None and chosen[GRAPH] is None:
-        raise NotAcceptable("none of the media types in Accept can be produced; use one of "
-                            + ", ".join(f.media_type for f in FORMATS))
-    return chosen
+        chosen.append(hinted.name if hinted else _best(candidates, ranges))
+    return chosen[0], chosen[1]
 
 
 def not_acceptable_for(kind: str) -> NotAcceptable:

@@ -358,7 +358,7 @@ class OxigraphStore:
         return [node.value for node in self._store.named_graphs() if isinstance(node, ox.NamedNode)]
 
     def close(self) -> None:
-        if self.path is not None:
+        if self.path is not None and not self.read_only:
             self._store.flush()
         del self._store
 

@@ -10,7 +10,7 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 from kb.knowledge import KnowledgeBase
-from kb.vocab import KNOWROB, RE, ROBOEARTH, SRDL2_COMP
+from kb.vocab import RE, ROBOEARTH, SRDL2_COMP
 
 ENVIRONMENTS = {"kitchen": "TUM kitchen", "lab": "Robot lab", "hospital-ward": "Hospital ward 3"}
 ROBOTS = {"pr2": "PR2", "amigo": "AMIGO"}
@@ -31,14 +31,21 @@ def environment_graph(knowledge_base: KnowledgeBase, uid: str, label: str) -> tu
 def robot_graph(knowledge_base: KnowledgeBase, uid: str, label: str) -> tuple[str, list]:
     iri = knowledge_base.iri("robots", uid)
     node = URIRef(iri)
-    laser = URIRef(iri + "#base_laser")
+    individual = URIRef(f"http://knowrob.org/kb/{uid}.owl#{uid}_robot1")
+    laser = URIRef(f"http://knowrob.org/kb/{uid}.owl#{uid}_base_laser")
     return iri, [
-        (node, RDF.type, SRDL2_COMP.Robot),
+        (node, RDF.type, RE.Robot),
         (node, RE.uid, Literal(uid)),
         (node, RDFS.label, Literal(label)),
-        (node, SRDL2_COMP.subComponent, laser),
+        (node, RE.describes, individual),
+        (individual, RDF.type, SRDL2_COMP.Robot),
+        (individual, SRDL2_COMP.subComponent, laser),
         (laser, RDF.type, SRDL2_COMP.LaserScanner),
     ]
+
+
+_MAP_CLASSES = {"localization": RE.LocalizationMap, "navigation": RE.NavigationMap,
+                "octomap": ROBOEARTH.OctoMap}
 
 
 def map_graph(knowledge_base: KnowledgeBase, map_id: str, environment_uid: str,
@@ -47,12 +54,12 @@ def map_graph(knowledge_base: KnowledgeBase, map_id: str, environment_uid: str,
     node = URIRef(iri)
     environment = URIRef(knowledge_base.iri("environments", environment_uid))
     return iri, [
-        (node, RDF.type, ROBOEARTH.OccupancyGridMap if kind != "octomap" else ROBOEARTH.OctoMap),
-        (node, RE.kind, Literal(kind)),
-        (node, RE.mapId, Literal(map_id)),
+        (node, RDF.type, _MAP_CLASSES[kind]),
+        (node, RE.mapKind, Literal(kind)),
+        (node, RE.forEnvironment, environment),
         (node, RE.height, Literal(height, datatype=XSD.double)),
-        (node, PROV.wasDerivedFrom, environment),
-        (node, KNOWROB.describedInMap, environment),
+        (node, RE.resolution, Literal(0.05, datatype=XSD.double)),
+        (node, PROV.wasDerivedFrom, URIRef(knowledge_base.iri("maps", f"octomap-{environment_uid}"))),
         (node, ROBOEARTH.linkToMapFile, Literal(f"{map_id}.pgm")),
     ]
 

@@ -23,10 +23,10 @@ BASE = "http://localhost:5000/kb/"
 PREFIXES = "PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n" \
            "PREFIX rdfs: <http://www.w3.org/2000/01/rdf-schema#>\n"
 ENVIRONMENT_LABELS = PREFIXES + "SELECT ?uid ?label WHERE { GRAPH ?g { ?e a re:Environment ; re:uid ?uid ; rdfs:label ?label } } ORDER BY ?uid"
-ROBOT_UIDS = PREFIXES + "SELECT ?robot ?uid WHERE { ?robot a <http://knowrob.org/kb/srdl2-comp.owl#Robot> ; re:uid ?uid } ORDER BY ?uid"
+ROBOT_UIDS = PREFIXES + "SELECT ?robot ?uid WHERE { ?robot a re:Robot ; re:uid ?uid } ORDER BY ?uid"
 MAPS_OF_KITCHEN = PREFIXES + (
-    "CONSTRUCT { ?map re:kind ?kind } WHERE { ?map <http://www.w3.org/ns/prov#wasDerivedFrom> "
-    f"<{BASE}environments/kitchen> ; re:kind ?kind }}")
+    "CONSTRUCT { ?map re:mapKind ?kind } WHERE { GRAPH ?map { ?map re:forEnvironment "
+    f"<{BASE}environments/kitchen> ; re:mapKind ?kind }} }}")
 
 
 @pytest.fixture(scope="module")

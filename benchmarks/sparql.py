@@ -1,0 +1,204 @@
+"""SPARQL endpoint figures: throughput against `oxigraph serve`, and a runaway query.
+
+Run from the repository root (by hand, not by CI)::
+
+    python benchmarks/sparql.py [--runs 3] [--seconds 20] [--clients 8] [--data DIR]
+
+1. Stores 10,000 maps (plus environments and robots; one graph each, as the service
+   does) and copies the store for the peer with ``oxigraph backup``.
+2. Throughput: ``--clients`` threads on 127.0.0.1, each with one keep-alive connection,
+   send a short SELECT (one map's graph, a different map each time) for ``--seconds``
+   to our endpoint (gunicorn, one process, 8 threads: how README runs production, with
+   the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
+   ``--runs`` times. Prints requests/s and median latency of each, and the ratio of the
+   medians.
+3. A runaway query (``SELECT (COUNT(*) ...) { ?a ?p ?o . ?b ?p ?o }``) against our
+   endpoint with a 2 s time limit: when its error answer came, the latency of a short
+   query and of /healthz sent meanwhile, and the server's memory before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import random
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.parse
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from kb.knowledge import KnowledgeBase  # noqa: E402
+from kb.settings import Settings  # noqa: E402
+from tests.live_server import descendants, free_port, rss_mib, running_server, wait_until_up  # noqa: E402
+from tests.sparql_data import seed  # noqa: E402
+
+MAPS = 10_000
+OXIGRAPH = Path(sys.executable).with_name("oxigraph")
+# What a robot asks of a map it was handed: its kind, height, environment and file.
+SHORT = ("PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n"
+         "PREFIX roboearth: <http://www.roboearth.org/kb/roboearth.owl#>\n"
+         "SELECT ?kind ?height ?environment ?file WHERE { GRAPH <http://localhost:5000/kb/maps/%s> {\n"
+         "  ?map re:mapKind ?kind ; re:height ?height ; re:forEnvironment ?environment ;\n"
+         "       roboearth:linkToMapFile ?file } }")
+RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
+ACCEPT = {"Accept": "application/sparql-results+json"}
+
+
+def prepare(data: Path) -> Path:
+    """Seed ``data`` once (a marker file says it is done); return the peer's copy."""
+    copy = data / "oxigraph-copy"
+    if (data / "seeded").exists():
+        return copy
+    started = time.monotonic()
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(data)}, environ={}))
+    try:
+        seed(knowledge_base, maps=MAPS)
+    finally:
+        knowledge_base.close()
+    subprocess.run([str(OXIGRAPH), "backup", "--location", str(data / "store"),
+                    "--destination", str(copy)], check=True, capture_output=True)
+    (data / "seeded").write_text("")
+    print(f"stored {MAPS} maps in {time.monotonic() - started:.1f} s", flush=True)
+    return copy
+
+
+def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float, float, int]:
+    """(requests/s, median latency in ms, errors) for ``clients`` threads for ``seconds``."""
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    errors = [0] * clients
+    stop_at = time.monotonic() + seconds
+
+    def client(index: int) -> None:
+        host, port = host_port.rsplit(":", 1)
+        connection = http.client.HTTPConnection(host, int(port), timeout=30)
+        chooser = random.Random(index)
+        try:
+            while time.monotonic() < stop_at:
+                text = SHORT % f"map-{chooser.randrange(MAPS):05d}"
+                started = time.monotonic()
+                connection.request("GET", f"{path}?query={urllib.parse.quote(text)}", headers=ACCEPT)
+                response = connection.getresponse()
+                body = response.read()
+                latencies[index].append(time.monotonic() - started)
+                if response.status != 200 or b'"bindings":[{' not in body:
+                    errors[index] += 1
+        finally:
+            connection.close()
+
+    threads = [threading.Thread(target=client, args=(n,)) for n in range(clients)]
+    began = time.monotonic()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    elapsed = time.monotonic() - began
+    everything = [latency for per_client in latencies for latency in per_client]
+    return len(everything) / elapsed, 1000 * statistics.median(everything), sum(errors)
+
+
+def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) -> None:
+    oxigraph_port = free_port()
+    with (data / "oxigraph.log").open("wb") as log:
+        peer = subprocess.Popen([str(OXIGRAPH), "serve-read-only", "--location", str(copy),
+                                 "--bind", f"127.0.0.1:{oxigraph_port}", "--union-default-graph"],
+                                stdout=log, stderr=subprocess.STDOUT)
+        try:
+            wait_until_up(f"http://127.0.0.1:{oxigraph_port}/query?query=ASK%7B%7D", peer)
+            with running_server(data, data / "gunicorn.log", gunicorn=True) as ours:
+                ours_host = ours.url.removeprefix("http://")
+                load(ours_host, "/sparql", clients, 1.0)  # warm: start the query workers
+                load(f"127.0.0.1:{oxigraph_port}", "/query", clients, 1.0)
+                figures = {"ours": [], "oxigraph": []}
+                for run in range(runs):
+                    for name, host, path in (("ours", ours_host, "/sparql"),
+                                             ("oxigraph", f"127.0.0.1:{oxigraph_port}", "/query")):
+                        rate, median_ms, errors = load(host, path, clients, seconds)
+                        figures[name].append((rate, median_ms))
+                        print(f"run {run + 1} {name:8s} {rate:8.0f} requests/s  median {median_ms:6.2f} ms"
+                              f"  errors {errors}", flush=True)
+        finally:
+            peer.terminate()
+            peer.wait(timeout=10)
+    ours_rate = statistics.median(rate for rate, _ in figures["ours"])
+    peer_rate = statistics.median(rate for rate, _ in figures["oxigraph"])
+    print(f"ours:     {ours_rate:.0f} requests/s, median latency "
+          f"{statistics.median(ms for _, ms in figures['ours']):.2f} ms (median of {runs} runs)")
+    print(f"oxigraph: {peer_rate:.0f} requests/s, median latency "
+          f"{statistics.median(ms for _, ms in figures['oxigraph']):.2f} ms (median of {runs} runs)")
+    print(f"ratio:    {ours_rate / peer_rate:.2f} of oxigraph's throughput (goal >= 0.3)")
+
+
+def runaway(data: Path) -> None:
+    limit = 2.0
+    environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(limit)}
+    with running_server(data, data / "gunicorn-runaway.log", gunicorn=True, environment=environment) as ours:
+        host, port = ours.url.removeprefix("http://").rsplit(":", 1)
+
+        def get(path: str) -> tuple[int, float]:
+            connection = http.client.HTTPConnection(host, int(port), timeout=60)
+            started = time.monotonic()
+            try:
+                connection.request("GET", path, headers=ACCEPT)
+                response = connection.getresponse()
+                response.read()
+                return response.status, time.monotonic() - started
+            finally:
+                connection.close()
+
+        short = "/sparql?query=" + urllib.parse.quote(SHORT % "map-00042")
+        for _ in range(8):
+            get(short)
+        time.sleep(1.5)  # every worker has finished starting
+        (app,) = _children(ours.pid)  # gunicorn's worker, which holds the knowledge base
+        memory_before = rss_mib(app), sum(rss_mib(pid) for pid in _children(app))
+        outcome = {}
+        thread = threading.Thread(target=lambda: outcome.update(
+            zip(("status", "elapsed"), get("/sparql?query=" + urllib.parse.quote(RUNAWAY)))))
+        thread.start()
+        time.sleep(0.3)
+        during = {"short query": [], "/healthz": []}
+        while thread.is_alive():
+            during["short query"].append(get(short)[1])
+            during["/healthz"].append(get("/healthz")[1])
+            time.sleep(0.02)
+        thread.join()
+        time.sleep(1.5)  # the replacement worker has started
+        memory_after = rss_mib(app), sum(rss_mib(pid) for pid in _children(app))
+    print(f"runaway query: answered {outcome['status']} after {outcome['elapsed']:.2f} s "
+          f"(time limit {limit:g} s)")
+    for name, values in during.items():
+        print(f"  {name} meanwhile: median {1000 * statistics.median(values):.1f} ms, "
+              f"max {1000 * max(values):.1f} ms ({len(values)} requests)")
+    print(f"  memory: server process {memory_before[0]:.0f} -> {memory_after[0]:.0f} MiB, "
+          f"query workers {memory_before[1]:.0f} -> {memory_after[1]:.0f} MiB")
+
+
+def _children(pid: int) -> list[int]:
+    return [child for child in descendants(pid)
+            if Path(f"/proc/{child}/stat").exists()
+            and int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--data", type=Path, help="data directory to keep between runs")
+    arguments = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        data = arguments.data or Path(scratch) / "data"
+        data.mkdir(parents=True, exist_ok=True)
+        copy = prepare(data)
+        throughput(data, copy, arguments.runs, arguments.seconds, arguments.clients)
+        runaway(data)
+
+
+if __name__ == "__main__":
+    main()
