@@ -103,6 +103,13 @@ class QueryTimeout(RoboEarthError):
     code = "query_timeout"
 
 
+class QueryTooLarge(RoboEarthError):
+    """A query needed more memory than a query worker may use and was stopped (503)."""
+
+    status = 503
+    code = "query_memory_limit"
+
+
 class CorruptData(RoboEarthError):
     """Stored bytes no longer match their hash: the data directory is damaged (500)."""
 

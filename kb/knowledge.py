@@ -130,6 +130,8 @@ class KnowledgeBase:
             No format the caller accepts fits the answer.
         QueryTimeout
             The time limit passed; the work has been stopped.
+        QueryTooLarge
+            The query's worker passed the memory limit; the work has been stopped.
         """
         if not isinstance(text, str) or not text.strip():
             raise BadInput("the query is empty", code="empty_query")
@@ -160,7 +162,9 @@ class KnowledgeBase:
             if self._closed:
                 raise RoboEarthError("the knowledge base is closed", code="closed")
             if self._query_workers is None:
-                self._query_workers = QueryWorkerPool(path, self.settings.query_workers)
+                self._query_workers = QueryWorkerPool(
+                    path, self.settings.query_workers,
+                    memory_limit_mib=self.settings.query_memory_limit)
             return self._query_workers
 
     def close(self) -> None:

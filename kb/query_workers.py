@@ -5,7 +5,8 @@ pyoxigraph has no query timeout, and it computes an aggregate (``COUNT``, ``GROU
 query: the thread would run on for as long as the query does. Here each query runs in a
 separate process that holds its own read-only handle on the on-disk store; the server
 waits for the answer at most the time limit and, past it, kills the process (SIGKILL),
-which really ends the work and gives its memory back, and starts a fresh one.
+which really ends the work and gives its memory back, and starts a fresh one. The same
+happens to a worker whose resident memory passes the memory limit while it works.
 
 Workers are plain ``python -m kb.query_workers STORE GENERATION`` subprocesses (no
 ``fork`` of the threaded server, no re-import of the server's ``__main__``), spoken to
@@ -37,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import kb.errors
-from kb.errors import QueryTimeout, RoboEarthError
+from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError
 from kb.results import Answer, Negotiated
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,10 @@ _HEADER = struct.Struct("!Q")
 #: Seconds a worker gets, past the time limit, to report its own cooperative timeout
 #: before it is killed.
 _GRACE = 0.2
+#: Seconds between two looks at a busy worker's memory.
+_MEMORY_CHECK_INTERVAL = 0.1
+_PAGE_SIZE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+_OVER_MEMORY = object()
 
 
 @dataclass(frozen=True)
@@ -70,11 +75,12 @@ class QueryWorkerPool:
     hands it the job and waits for its answer until the job's time limit.
     """
 
-    def __init__(self, store_path: str | Path, size: int) -> None:
+    def __init__(self, store_path: str | Path, size: int, *, memory_limit_mib: int = 0) -> None:
         if size < 1:
             raise ValueError(f"a query worker pool needs at least one worker, got {size}")
         self.store_path = Path(store_path)
         self.size = size
+        self.memory_limit_mib = memory_limit_mib  #: 0: no limit
         self._idle: deque[_Worker] = deque()
         self._all: set[_Worker] = set()
         self._changed = threading.Condition()
@@ -89,6 +95,8 @@ class QueryWorkerPool:
         QueryTimeout
             No worker became free, or the worker did not answer, within the time limit;
             a worker that did not answer has been killed.
+        QueryTooLarge
+            The worker's resident memory passed ``memory_limit_mib``; it has been killed.
         RoboEarthError
             Whatever the store raised for the query (``BadInput``, ``NotAcceptable`` ...),
             re-raised here with its class, code and message.
@@ -97,17 +105,20 @@ class QueryWorkerPool:
         worker = self._take(deadline, job.generation)
         try:
             worker.send(job)
-            reply = worker.receive(deadline + _GRACE)
+            reply = worker.receive(deadline + _GRACE, self.memory_limit_mib)
         except OSError as error:  # the worker died under us (killed by the kernel?)
             self._discard(worker, job.generation)
             raise RoboEarthError(f"a query worker failed: {error}", code="query_worker_failed") from None
         except BaseException:
             self._discard(worker, job.generation)
             raise
-        if reply is None:
+        if reply is None or reply is _OVER_MEMORY:
             self._discard(worker, job.generation)
             with self._changed:
                 self.killed += 1
+            if reply is _OVER_MEMORY:
+                raise QueryTooLarge(f"the query needed more than {self.memory_limit_mib} MiB "
+                                    "and was stopped")
             raise QueryTimeout(f"the query ran past the time limit of {job.time_limit:g} s "
                                "and was stopped")
         self._give_back(worker)
@@ -203,17 +214,32 @@ class _Worker:
     def send(self, job: QueryJob) -> None:
         _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
 
-    def receive(self, deadline: float):
-        """The worker's reply, or ``None`` if none began to arrive before ``deadline``."""
-        remaining = deadline - time.monotonic()
-        ready, _, _ = select.select([self.process.stdout], [], [], max(remaining, 0.0))
-        if not ready:
-            return None
+    def receive(self, deadline: float, memory_limit_mib: int = 0):
+        """The worker's reply; ``None`` if none began to arrive before ``deadline``;
+        ``_OVER_MEMORY`` if the worker's resident memory passed ``memory_limit_mib``."""
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
+            ready, _, _ = select.select([self.process.stdout], [], [], wait)
+            if ready:
+                break
+            if memory_limit_mib and self.resident_mib() > memory_limit_mib:
+                return _OVER_MEMORY
         frame = _read_frame(self.process.stdout)
         if frame is None:
             raise RoboEarthError("a query worker ended without answering; see the server log",
                                  code="query_worker_failed")
         return pickle.loads(frame)
+
+    def resident_mib(self) -> float:
+        """The worker's resident memory (Linux ``/proc``; 0 where that is missing)."""
+        try:
+            with open(f"/proc/{self.pid}/statm") as statm:
+                return int(statm.read().split()[1]) * _PAGE_SIZE / 2**20
+        except (OSError, IndexError, ValueError):
+            return 0.0
 
     def stop(self, *, kill: bool) -> None:
         if kill:

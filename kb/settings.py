@@ -84,6 +84,9 @@ SETTINGS: tuple[Setting, ...] = (
             "Worker processes that run public SPARQL queries on the on-disk store, each "
             "killed and replaced when a query passes the time limit; 0 runs queries in the "
             "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
+    Setting("query_memory_limit", 1024,
+            "MiB of memory a query worker may hold before its query is stopped (checked every "
+            "0.1 s); 0 for no limit.", _non_negative_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("occupancy_threshold", 0.5,

@@ -195,3 +195,22 @@ def test_a_pool_refuses_work_after_close(tmp_path):
     with pytest.raises(Exception) as raised:
         pool.answer(job)
     assert raised.value.code == "closed"
+
+
+def test_a_query_that_hoards_memory_is_stopped(tmp_path):
+    # Sorting 10^8 rows needs gigabytes before the first row; the limit here is 150 MiB.
+    hoarder = ("SELECT ?w ?x ?y ?z WHERE { "
+               + " ".join(f"VALUES ?{v} {{ {_HUNDRED} }}" for v in "wxyz") + " } ORDER BY ?z ?y ?x ?w")
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 20.0, "query_workers": 1,
+         "query_memory_limit": 150}, environ={}))
+    try:
+        assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
+        started = time.monotonic()
+        with pytest.raises(Exception) as raised:
+            knowledge_base.public_answer(hoarder)
+        assert raised.value.code == "query_memory_limit" and raised.value.status == 503
+        assert time.monotonic() - started < 10
+        assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
+    finally:
+        knowledge_base.close()
