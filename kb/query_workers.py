@@ -204,10 +204,12 @@ class _Worker:
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
+        # Run from the directory that holds this ``kb`` package: ``-m`` puts the working
+        # directory first on sys.path, so the worker runs the server's own code whether
+        # that is installed or a source tree.
         process = subprocess.Popen(
-            [sys.executable, "-m", "kb.query_workers", str(store_path), str(generation)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0,
-            env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [_ROOT, os.environ.get("PYTHONPATH")]))},
+            [sys.executable, "-m", "kb.query_workers", str(store_path.resolve()), str(generation)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, cwd=_ROOT,
             start_new_session=True)  # a Ctrl-C meant for the server is not the workers'
         return cls(process)
 
@@ -261,8 +263,7 @@ class _Worker:
                 pass
 
 
-# The directory that holds the ``kb`` package, so that a worker imports the same code
-# as the server even when the server was started from elsewhere.
+# The directory that holds the ``kb`` package.
 _ROOT = str(Path(__file__).resolve().parent.parent)
 
 

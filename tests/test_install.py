@@ -67,6 +67,8 @@ def test_the_installed_service_serves_from_another_directory(installed, tmp_path
         examples = _get_when_up(f"http://127.0.0.1:{port}/sparql/examples")
         assert b"environments" in examples
         assert b"0 environments" in _get_when_up(f"http://127.0.0.1:{port}/")
+        # The SPARQL endpoint's query workers run the installed code too.
+        assert b'"boolean":true' in _get_when_up(f"http://127.0.0.1:{port}/sparql?query=ASK%7B%7D")
     finally:
         server.terminate()
         server.wait(timeout=10)
