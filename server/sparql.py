@@ -32,8 +32,6 @@ def endpoint():
     Flask answers other methods with 405 and an ``Allow`` header.
     """
     parameters, text = _read_request()
-    if "update" in parameters:
-        raise BadInput(_READ_ONLY, code="update_refused")
     answer = current_kb().public_answer(
         text,
         accept=request.headers.get("Accept"),
@@ -60,6 +58,8 @@ def _read_request() -> tuple[MultiDict, str]:
     """
     if request.method == "GET":
         parameters = MultiDict(request.args)
+        if "update" in parameters:
+            raise BadInput(_READ_ONLY, code="update_refused")
         return parameters, _one_query(parameters)
     media_type = request.mimetype
     if media_type == _FORM:

@@ -240,7 +240,10 @@ def test_the_manifest_update_cases_are_refused_and_change_nothing(client, knowle
     headers = {"Content-Type": content_type} if content_type else {}
     response = client.open(path, method=method, data=body, headers=headers)
     assert response.status_code // 100 == 4, (name, response.status_code)
-    assert response.get_json()["error"]["message"]
+    error = response.get_json()["error"]
+    # Refused as an update wherever the request says it is one; a body of unknown type is 415.
+    untyped_post = method == "POST" and content_type in ("text/plain", None)
+    assert error["code"] == ("unsupported_media_type" if untyped_post else "update_refused"), (name, error)
     assert _store_contents(knowledge_base) == before
     if follow_up is not None:
         check = client.post("/sparql/", data=follow_up, headers={"Content-Type": DIRECT})
