@@ -219,13 +219,15 @@ class _Worker:
     def receive(self, deadline: float, memory_limit_mib: int = 0):
         """The worker's reply; ``None`` if none began to arrive before ``deadline``;
         ``_OVER_MEMORY`` if the worker's resident memory passed ``memory_limit_mib``."""
+        # poll, not select: a busy server's descriptors may be numbered past FD_SETSIZE.
+        poller = select.poll()
+        poller.register(self.process.stdout, select.POLLIN | select.POLLHUP | select.POLLERR)
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
             wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
-            ready, _, _ = select.select([self.process.stdout], [], [], wait)
-            if ready:
+            if poller.poll(max(1, int(wait * 1000))):
                 break
             if memory_limit_mib and self.resident_mib() > memory_limit_mib:
                 return _OVER_MEMORY
