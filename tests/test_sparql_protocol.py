@@ -433,3 +433,18 @@ def test_negotiate_picks_per_kind_and_refuses_only_when_nothing_fits():
     with pytest.raises(Exception) as raised:
         negotiate("image/png, text/html")
     assert raised.value.status == 406
+
+
+@pytest.mark.parametrize("text, service, dataset", [
+    ("SELECT * WHERE { SERVICE <http://x/> { ?s ?p ?o } }", True, False),
+    ("select * { service silent ?endpoint { } }", True, False),
+    ('SELECT * WHERE { ?s <http://x/SERVICE#FROM> "SERVICE FROM" } # SERVICE FROM', False, False),
+    ("SELECT * WHERE { ?s ?p '''a\nSERVICE\nb''' }", False, False),
+    ("SELECT * FROM <http://g/1> WHERE { ?s ?p ?o }", False, True),
+    ("ASK FROM NAMED <http://g/1> { GRAPH ?g { ?s ?p ?o } }", False, True),
+])
+def test_keywords_are_found_in_the_syntax_only(text, service, dataset):
+    from kb.store import calls_a_service, states_its_dataset
+
+    assert calls_a_service(text) is service
+    assert states_its_dataset(text) is dataset
