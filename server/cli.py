@@ -31,6 +31,9 @@ def main() -> None:
 @click.option("--demo", is_flag=True, help="Seed a demo environment and robot if they are missing.")
 def serve(data_dir: str | None, host: str, port: int, demo: bool) -> None:
     """Run the web service on its embedded on-disk store (one process, threads)."""
+    import signal
+    import sys
+
     from werkzeug.serving import run_simple
 
     from server.app import create_app
@@ -44,6 +47,9 @@ def serve(data_dir: str | None, host: str, port: int, demo: bool) -> None:
         for added in seed_demo(knowledge_base):
             click.echo(f"demo: added {added}")
     click.echo(f"serving {knowledge_base.settings.data} on http://{host}:{port}/")
+    # SIGTERM (a service manager, a test) exits through Python, so the knowledge base is
+    # closed (see create_app) and its query workers end with the server.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))
     run_simple(host, port, app, threaded=True)
 
 

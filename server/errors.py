@@ -35,8 +35,9 @@ def register_error_handlers(app: Flask) -> None:
                                   "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
         code = (error.name or "error").lower().replace(" ", "_")
         response = error_response(error.code or 500, code, error.description or error.name)
-        if error.code == 405 and hasattr(error, "valid_methods") and error.valid_methods:
-            response.headers["Allow"] = ", ".join(error.valid_methods)
+        allow = dict(error.get_headers()).get("Allow")
+        if allow:  # a 405 must say which methods are allowed
+            response.headers["Allow"] = allow
         return response
 
     @app.errorhandler(Exception)

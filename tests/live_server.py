@@ -1,21 +1,36 @@
-"""A real ``roboearth serve`` on loopback, in a subprocess, for end-to-end tests."""
+"""A real server on loopback, as a subprocess, and the /proc figures the tests read from it.
+
+``roboearth serve`` (werkzeug, threads) or gunicorn with one process and threads, the way
+README says production runs. The server closes its knowledge base when it is stopped, so
+its query workers end with it; :func:`running_server` checks that they did.
+"""
 
 from __future__ import annotations
 
-import json
 import os
-import signal
 import socket
 import subprocess
 import sys
 import time
-import urllib.error
 import urllib.request
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from tests.conftest import REPOSITORY
 
 LAUNCHER = "import sys; from server.cli import main; sys.exit(main())"
+
+
+@dataclass
+class LiveServer:
+    url: str
+    process: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
 
 
 def free_port() -> int:
@@ -24,89 +39,90 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
-def cli(*args: str, env: dict | None = None) -> str:
-    """Run ``roboearth ARGS`` as a process and return what it printed."""
-    done = subprocess.run([sys.executable, "-c", LAUNCHER, *args], cwd=REPOSITORY, capture_output=True,
-                          text=True, env={**os.environ, **(env or {})}, timeout=120)
-    if done.returncode != 0:
-        raise AssertionError(f"roboearth {' '.join(args)} failed: {done.stderr}")
-    return done.stdout
-
-
-class LiveServer:
-    """``roboearth serve --data DATA`` on a free port; a context manager."""
-
-    def __init__(self, data: Path, *extra: str, env: dict | None = None) -> None:
-        self.data = data
-        self.extra = extra
-        self.env = {**os.environ, **(env or {})}
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> LiveServer:
-        self.log = (self.data.parent / f"serve-{self.port}.log").open("ab")
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", LAUNCHER, "serve", "--data", str(self.data), "--port", str(self.port),
-             *self.extra], cwd=REPOSITORY, env=self.env, stdout=self.log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                self.get("/healthz")
-                return self
-            except OSError:
-                if self.process.poll() is not None or time.monotonic() > deadline:
-                    raise AssertionError("the server did not start: "
-                                         + (self.data.parent / f"serve-{self.port}.log").read_text())
-                time.sleep(0.1)
-
-    def stop(self, sig: int = signal.SIGTERM) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(sig)
-            self.process.wait(timeout=20)
-        self.log.close()
-
-    def __enter__(self) -> LiveServer:
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def request(self, method: str, path: str, body: bytes | None = None,
-                headers: dict | None = None) -> tuple[int, dict, bytes]:
-        request = urllib.request.Request(self.url + path, data=body, method=method, headers=headers or {})
+@contextmanager
+def running_server(data_dir: Path, log_path: Path, *, environment: Mapping[str, str] | None = None,
+                   gunicorn: bool = False, threads: int = 8) -> Iterator[LiveServer]:
+    """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers."""
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "ROBOEARTH_DATA": str(data_dir),
+           **(environment or {})}
+    if gunicorn:
+        command = [sys.executable, "-m", "gunicorn", "--workers", "1", "--threads", str(threads),
+                   "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
+                   "--graceful-timeout", "5", "server:create_app()"]
+    else:
+        command = [sys.executable, "-c", LAUNCHER, "serve", "--data", str(data_dir), "--port", str(port)]
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(command, cwd=REPOSITORY, env=env, stdout=log, stderr=subprocess.STDOUT)
+        server = LiveServer(f"http://127.0.0.1:{port}", process)
+        workers: set[int] = set()
         try:
-            with urllib.request.urlopen(request, timeout=60) as response:
-                return response.status, dict(response.headers), response.read()
-        except urllib.error.HTTPError as error:
-            return error.code, dict(error.headers), error.read()
-
-    def get(self, path: str, headers: dict | None = None) -> bytes:
-        status, _, body = self.request("GET", path, headers=headers)
-        if status != 200:
-            raise AssertionError(f"GET {path}: {status} {body[:300]!r}")
-        return body
-
-    def json(self, method: str, path: str, payload: object, headers: dict | None = None) -> tuple[int, dict]:
-        status, _, body = self.request(method, path, json.dumps(payload).encode(),
-                                       {"Content-Type": "application/json", **(headers or {})})
-        return status, json.loads(body)
-
-    def upload(self, path: str, fields: dict, files: dict, token: str) -> tuple[int, dict]:
-        body, content_type = multipart(fields, files)
-        status, _, answer = self.request("POST", path, body,
-                                         {"Content-Type": content_type, "Authorization": f"Bearer {token}"})
-        return status, json.loads(answer)
+            wait_until_up(server.url + "/healthz", process)
+            yield server
+            workers = set(descendants(process.pid))
+        finally:
+            process.terminate()
+            try:
+                process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [pid for pid in workers if alive(pid)]
+    assert not left, f"query workers {left} outlived the server; see {log_path}"
 
 
-def multipart(fields: dict, files: dict) -> tuple[bytes, str]:
-    """A multipart/form-data body: ``files`` maps field -> (file name, bytes)."""
-    boundary = "roboearth-test-boundary-7f3a"
-    parts = []
-    for name, value in fields.items():
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode())
-    for name, (file_name, data) in files.items():
-        parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{file_name}"\r\n'
-                     f"Content-Type: application/octet-stream\r\n\r\n".encode() + data + b"\r\n")
-    parts.append(f"--{boundary}--\r\n".encode())
-    return b"".join(parts), f"multipart/form-data; boundary={boundary}"
+def wait_until_up(url: str, process: subprocess.Popen, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        if process.poll() is not None:
+            raise RuntimeError(f"the server exited with {process.returncode} before answering")
+        try:
+            with urllib.request.urlopen(url, timeout=5) as response:
+                response.read()
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def descendants(pid: int) -> list[int]:
+    """The processes whose parent chain leads to ``pid`` (gunicorn's worker, query workers)."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            # The command name is in parentheses and may hold spaces; the ppid follows it.
+            parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [child for child, ppid in parents.items() if ppid == parent]
+        found.extend(children)
+        frontier.extend(children)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def rss_mib(pid: int) -> float:
+    """Resident memory of ``pid`` in MiB (0 if it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import REPOSITORY
-from tests.live_server import LiveServer
+from tests.service_client import ServiceServer
 
 CHROMIUM = os.environ.get("ROBOEARTH_CHROMIUM", "/usr/bin/chromium")
 SCREENSHOTS = REPOSITORY / "tests" / "screenshots"
@@ -27,7 +27,7 @@ pytestmark = pytest.mark.skipif(
 @pytest.fixture(scope="module")
 def demo_server(tmp_path_factory):
     data = tmp_path_factory.mktemp("browser") / "data"
-    with LiveServer(data, "--demo") as server:
+    with ServiceServer(data, "--demo") as server:
         yield server
 
 

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from tests.conftest import shared_file
-from tests.live_server import LiveServer, cli, multipart
+from tests.service_client import ServiceServer, cli, multipart
 from tests.robots_for_tests import mobile_robot_urdf
 
 
@@ -31,7 +31,7 @@ def by_kind(answer):
 def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
     geb079 = shared_file("octomaps/geb079.bt").read_bytes()
     pr2 = shared_file("srdl/knowrob_indigo/PR2.owl").read_bytes()
-    with LiveServer(data) as server:
+    with ServiceServer(data) as server:
         status, body = server.upload("/api/environments", {"uid": "geb079", "label": "FR-079 corridor"},
                                      {"octomap": ("geb079.bt", geb079)}, token)
         assert status == 201, body
@@ -70,7 +70,7 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
         assert second_maps["navigation"]["id"] != maps["navigation"]["id"]
         assert second_maps["navigation"]["generated"] is True
 
-    with LiveServer(data) as server:
+    with ServiceServer(data) as server:
         status, after = server.json("POST", "/api/map-requests", {"environment": "geb079", "robot": "lower"})
         assert status == 200
         assert {e["id"] for e in after["maps"]} == {e["id"] for e in second["maps"]}
@@ -82,7 +82,7 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
 
 def test_killing_the_server_in_the_middle_of_an_upload_stores_nothing(data, token):
     geb079 = shared_file("octomaps/geb079.bt").read_bytes()
-    server = LiveServer(data).start()
+    server = ServiceServer(data).start()
     try:
         body, content_type = multipart({"uid": "half"}, {"octomap": ("geb079.bt", geb079)})
         connection = socket.create_connection(("127.0.0.1", server.port), timeout=10)
@@ -94,11 +94,11 @@ def test_killing_the_server_in_the_middle_of_an_upload_stores_nothing(data, toke
         connection.close()
     finally:
         server.stop()
-    with LiveServer(data) as server:
+    with ServiceServer(data) as server:
         assert json.loads(server.get("/api/environments")) == []
         status, body = server.upload("/api/environments", {"uid": "half"}, {"octomap": ("geb079.bt", geb079)},
                                      token)
         assert status == 201, body
-    with LiveServer(data) as server:
+    with ServiceServer(data) as server:
         record = json.loads(server.get("/api/environments/half"))
         assert record["octomap"]["parameters"]["leaves"] > 0
