@@ -3,6 +3,7 @@ the named queries. The command line, the API and the web pages all call it."""
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterable, Sequence
 from functools import cached_property
 from pathlib import Path

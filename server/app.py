@@ -66,7 +66,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     @app.get("/healthz")
     def healthz():
-        graphs = len(current_kb().store.graph_names())
-        return jsonify({"status": "ok", "version": kb.__version__, "graphs": graphs})
+        # A probe that touches the store but stays O(1): counting graphs grew with the data.
+        current_kb().store.query("ASK { GRAPH ?g { ?s ?p ?o } }")
+        return jsonify({"status": "ok", "version": kb.__version__})
 
     return app

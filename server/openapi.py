@@ -30,6 +30,30 @@ _WRITE_ERRORS = {"400": _ERROR, "401": _ERROR, "403": _ERROR, "404": _ERROR, "40
                  "413": _ERROR, "415": _ERROR}
 
 
+_SPARQL_RESULTS = {media: {"schema": {"type": "string"}} for media in (
+    "application/sparql-results+json", "application/sparql-results+xml", "text/csv",
+    "text/tab-separated-values", "text/turtle", "application/n-triples", "application/rdf+xml",
+    "application/ld+json")}
+_SPARQL_RESPONSES = {"200": {"description": "The answer, in the negotiated format", "content": _SPARQL_RESULTS},
+                     "400": _ERROR, "406": _ERROR, "415": _ERROR, "503": _ERROR}
+_GRAPH_URIS = [{"name": name, "in": "query", "required": False, "style": "form", "explode": True,
+                "schema": {"type": "array", "items": {"type": "string"}}}
+               for name in ("default-graph-uri", "named-graph-uri")]
+_SPARQL = {
+    "get": {"summary": "SPARQL 1.1 Protocol query (read-only; updates are refused)",
+            "parameters": [{"name": "query", "in": "query", "required": True, "schema": {"type": "string"}},
+                           *_GRAPH_URIS],
+            "responses": _SPARQL_RESPONSES},
+    "post": {"summary": "SPARQL 1.1 Protocol query by POST (form or application/sparql-query)",
+             "parameters": _GRAPH_URIS,
+             "requestBody": {"required": True, "content": {
+                 "application/x-www-form-urlencoded": {"schema": {
+                     "type": "object", "required": ["query"], "properties": {"query": {"type": "string"}}}},
+                 "application/sparql-query": {"schema": {"type": "string"}}}},
+             "responses": _SPARQL_RESPONSES},
+}
+
+
 def openapi_document() -> dict:
     """The document; built on each call so that it is always the code's own."""
     return {
@@ -122,6 +146,8 @@ def openapi_document() -> dict:
                                       "content": {"application/octet-stream": {"schema": _FILE}}},
                               "304": {"description": "Not modified (If-None-Match)"},
                               "400": _ERROR, "404": _ERROR}}},
+            "/sparql": _SPARQL,
+            "/sparql/": _SPARQL,
             "/sparql/examples": {"get": {
                 "summary": "The named queries (name, description, parameters, text)",
                 "responses": {"200": {"description": "Queries", "content": _JSON_ARRAY}}}},

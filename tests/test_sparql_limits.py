@@ -2,8 +2,8 @@
 
 Against gunicorn with one process and threads (how README says production runs), over
 200,000 stored triples, with a 2 s time limit: the issue's example aggregate (about 40 s
-uncut here) is answered with an error within the limit + 1 s; meanwhile a short query
-and /healthz answer within 100 ms; afterwards the server's memory is back near where it
+uncut here) is answered with an error within the limit + 1 s; meanwhile a short query,
+a map download and /healthz answer within 100 ms; afterwards the server's memory is back near where it
 was, and the worker that ran the query is gone.
 """
 
@@ -19,9 +19,11 @@ import urllib.request
 import pytest
 from rdflib import Literal, URIRef
 
+from kb.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.knowledge import KnowledgeBase
 from kb.query_workers import QueryJob, QueryWorkerPool
 from kb.results import negotiate
+from kb.service import MapRequest
 from kb.settings import Settings
 from tests.live_server import alive, descendants, rss_mib, running_server
 
@@ -52,11 +54,15 @@ def server(tmp_path_factory):
     knowledge_base = KnowledgeBase(Settings.load({"data": str(root / "data")}, environ={}))
     try:
         _seed_200k(knowledge_base)
+        seed_demo(knowledge_base)
+        answer = knowledge_base.service.request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
     finally:
         knowledge_base.close()
     environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "2"}
     with running_server(root / "data", root / "gunicorn.log", environment=environment,
                         gunicorn=True) as live:
+        live.map_download = next(entry["links"]["pgm"] for entry in answer["maps"]
+                                 if entry["kind"] == "localization")
         yield live
 
 
@@ -91,7 +97,7 @@ def _query_workers(server) -> list[int]:
 def _warm(server) -> None:
     """Start the pool and let both workers finish importing (a cold one takes ~0.3 s)."""
     status, body, _ = _get(_query_url(server, "SELECT (COUNT(*) AS ?c) WHERE { ?s ?p ?o }"))
-    assert status == 200 and b'"200000"' in body
+    assert status == 200 and int(json.loads(body)["results"]["bindings"][0]["c"]["value"]) > 200_000
     deadline = time.monotonic() + 10
     while len(_query_workers(server)) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -116,8 +122,8 @@ def test_a_runaway_aggregate_is_stopped_and_the_server_stays_responsive(server):
     runaway.start()
     time.sleep(0.5)  # it is computing in a worker now
     latencies = []
-    while len(latencies) < 16:
-        for url in (_query_url(server, SHORT), f"{server.url}/healthz"):
+    while len(latencies) < 24:
+        for url in (_query_url(server, SHORT), server.url + server.map_download, f"{server.url}/healthz"):
             status, _, elapsed = _get(url)
             assert status == 200
             latencies.append(elapsed)
