@@ -146,26 +146,38 @@ def bounding_box(model: RobotModel, positions: Mapping[str, float]) -> Box:
     kinematic skeleton; links whose extent is unknown are listed in ``unknown``.
     """
     poses, missing = link_poses(model, positions)
-    corners = []
-    points = []
-    unknown = []
+    extents = link_extents(model, poses)
+    unknown = [name for name in poses
+               if any(shape.box_min is None for shape in model.links[name].shapes)]
+    points = [extents[name] if name in extents else np.vstack([poses[name][:3, 3]] * 2)
+              for name in poses]
+    for joint in missing:
+        unknown.append(model.joints[joint].child)
+    everything = np.vstack(points)
+    low, high = everything.min(axis=0), everything.max(axis=0)
+    return Box(tuple(float(v) for v in low), tuple(float(v) for v in high), tuple(unknown))
+
+
+def link_extents(model: RobotModel, poses: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The box of each posed link's known collision geometry in the root frame, metres.
+
+    ``poses`` is :func:`link_poses`'s first answer. Returns link name -> 2x3 array
+    ``[minimum, maximum]``; links with no shape of known extent are left out.
+    """
     signs = np.array([[sx, sy, sz] for sx in (0, 1) for sy in (0, 1) for sz in (0, 1)], dtype=float)
+    extents = {}
     for name, pose in poses.items():
-        link = model.links[name]
-        known = [shape for shape in link.shapes if shape.box_min is not None]
-        if len(known) < len(link.shapes):
-            unknown.append(name)
-        if not known:
-            points.append(pose[:3, 3])
-        for shape in known:
+        corners = []
+        for shape in model.links[name].shapes:
+            if shape.box_min is None:
+                continue
             local = shape.box_min + signs * (shape.box_max - shape.box_min)
             placed = pose @ shape.origin
             corners.append(local @ placed[:3, :3].T + placed[:3, 3])
-    for joint in missing:
-        unknown.append(model.joints[joint].child)
-    everything = np.vstack(corners + [np.array(points).reshape(-1, 3)])
-    low, high = everything.min(axis=0), everything.max(axis=0)
-    return Box(tuple(float(v) for v in low), tuple(float(v) for v in high), tuple(unknown))
+        if corners:
+            stacked = np.vstack(corners)
+            extents[name] = np.vstack([stacked.min(axis=0), stacked.max(axis=0)])
+    return extents
 
 
 @dataclass(frozen=True)

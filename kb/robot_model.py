@@ -114,47 +114,90 @@ def check_tree(links: dict[str, Link], joints: dict[str, Joint]) -> str:
     ------
     BadInput
         No link; a joint naming a missing link; a link with two parent joints; no root
-        (a cycle), several roots, or links in a cycle apart from the tree.
+        (a cycle), several roots, or links in a cycle apart from the tree. The first
+        problem :func:`tree_problems` finds is the message; ``details["problem"]`` is its kind.
     """
     if not links:
         raise BadInput("the robot has no link", code="bad_robot")
+    root, problems = tree_problems(links, joints)
+    if problems:
+        first = problems[0]
+        raise BadInput(first.message, code="bad_robot",
+                       details={"problem": first.kind, "links": list(first.links),
+                                "joints": list(first.joints)})
+    return root
+
+
+@dataclass(frozen=True)
+class TreeProblem:
+    """One way a robot's joints fail to make a tree.
+
+    ``kind`` is ``missing-link`` (a joint names a link the robot does not have),
+    ``two-parents`` (a link is the child of two joints), ``self-loop`` (a joint joins a
+    link to itself), ``no-root`` (every link has a parent: a cycle), ``several-roots`` or
+    ``cycle`` (links in a cycle apart from the tree). ``links`` and ``joints`` name the
+    links and joints concerned.
+    """
+
+    kind: str
+    message: str
+    links: tuple[str, ...] = ()
+    joints: tuple[str, ...] = ()
+
+
+def tree_problems(links: dict[str, Link], joints: dict[str, Joint]) -> tuple[str | None, list[TreeProblem]]:
+    """Every way ``joints`` fail to join ``links`` into one tree, and the root if there is one.
+
+    A joint with a problem of its own (a missing link, a second parent, a self-loop) is
+    left out of the rest of the analysis, so one mistake is reported once. The root is
+    ``None`` unless exactly one link has no parent.
+    """
+    problems: list[TreeProblem] = []
     parents: dict[str, str] = {}
-    for joint in joints.values():
-        for role, link in (("parent", joint.parent), ("child", joint.child)):
-            if link not in links:
-                raise BadInput(f"joint {joint.name!r} names {role} link {link!r}, which the robot "
-                               "does not have", code="bad_robot")
-        if joint.child in parents:
-            raise BadInput(f"link {joint.child!r} has two parent joints, {parents[joint.child]!r} "
-                           f"and {joint.name!r}; a robot is a tree", code="bad_robot")
-        if joint.parent == joint.child:
-            raise BadInput(f"joint {joint.name!r} joins link {joint.child!r} to itself (a cycle)",
-                           code="bad_robot")
-        parents[joint.child] = joint.name
-    roots = [name for name in links if name not in parents]
-    if not roots:
-        raise BadInput("the robot has no root link: its joints form a cycle", code="bad_robot")
-    if len(roots) > 1:
-        raise BadInput(f"the robot has {len(roots)} root links ({', '.join(roots[:10])}); "
-                       "a robot has exactly one, joined to every other link by joints",
-                       code="bad_robot")
-    # Each link has at most one parent and only one link has none, so a link the root does
-    # not reach must lie on a cycle.
-    reached = {roots[0]}
-    frontier = [roots[0]]
     children: dict[str, list[str]] = {}
     for joint in joints.values():
+        missing = [(role, link) for role, link in (("parent", joint.parent), ("child", joint.child))
+                   if link not in links]
+        if missing:
+            role, link = missing[0]
+            problems.append(TreeProblem(
+                "missing-link", f"joint {joint.name!r} names {role} link {link!r}, which the robot "
+                "does not have", (link,), (joint.name,)))
+            continue
+        if joint.child in parents:
+            problems.append(TreeProblem(
+                "two-parents", f"link {joint.child!r} has two parent joints, {parents[joint.child]!r} "
+                f"and {joint.name!r}; a robot is a tree", (joint.child,), (parents[joint.child], joint.name)))
+            continue
+        if joint.parent == joint.child:
+            problems.append(TreeProblem(
+                "self-loop", f"joint {joint.name!r} joins link {joint.child!r} to itself (a cycle)",
+                (joint.child,), (joint.name,)))
+            continue
+        parents[joint.child] = joint.name
         children.setdefault(joint.parent, []).append(joint.child)
+    roots = [name for name in links if name not in parents]
+    if not roots:
+        problems.append(TreeProblem("no-root", "the robot has no root link: its joints form a cycle",
+                                    tuple(links), tuple(parents.values())))
+        return None, problems
+    if len(roots) > 1:
+        problems.append(TreeProblem(
+            "several-roots", f"the robot has {len(roots)} root links ({', '.join(roots[:10])}); "
+            "a robot has exactly one, joined to every other link by joints", tuple(roots)))
+    # Each link has at most one parent, so a link no root reaches must lie on a cycle.
+    reached = set(roots)
+    frontier = list(roots)
     while frontier:
-        link = frontier.pop()
-        for child in children.get(link, ()):
+        for child in children.get(frontier.pop(), ()):
             reached.add(child)
             frontier.append(child)
-    cyclic = [name for name in links if name not in reached]
+    cyclic = sorted(name for name in links if name not in reached)
     if cyclic:
-        raise BadInput(f"the joints form a cycle through link(s) {', '.join(sorted(cyclic)[:10])}",
-                       code="bad_robot")
-    return roots[0]
+        problems.append(TreeProblem(
+            "cycle", f"the joints form a cycle through link(s) {', '.join(cyclic[:10])}",
+            tuple(cyclic), tuple(parents[name] for name in cyclic)))
+    return (roots[0] if len(roots) == 1 else None), problems
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:

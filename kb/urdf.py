@@ -65,17 +65,7 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         Not XML, declares entities, not a ``<robot>``, a missing or malformed attribute or
         number (named), or the joints do not make one tree.
     """
-    try:
-        root = SafeElementTree.fromstring(data, forbid_dtd=False, forbid_entities=True,
-                                          forbid_external=True)
-    except DefusedXmlException as error:
-        raise BadInput(f"the URDF was refused: it declares XML entities or external references "
-                       f"({type(error).__name__}), which an upload may not use",
-                       code="xml_entities_refused") from None
-    except SafeElementTree.ParseError as error:
-        raise BadInput(f"the URDF is not well-formed XML: {error}", code="bad_urdf") from None
-    if root.tag != "robot":
-        raise BadInput(f"a URDF's root element is <robot>, not <{root.tag}>", code="bad_urdf")
+    root = parse_urdf_document(data)
     name = root.get("name") or "robot"
     warnings: list[str] = []
 
@@ -112,6 +102,29 @@ def read_urdf(data: bytes, *, source: Path | None = None,
     assign_iris(model, namespace)
     model.srdl = srdl_triples(model, namespace)
     return model
+
+
+def parse_urdf_document(data: bytes):
+    """The ``<robot>`` element of a URDF document, parsed safely (no entity is ever expanded).
+
+    Raises
+    ------
+    BadInput
+        Not well-formed XML (``bad_urdf``), entities or external references
+        (``xml_entities_refused``), a root element other than ``<robot>`` (``bad_urdf``).
+    """
+    try:
+        root = SafeElementTree.fromstring(data, forbid_dtd=False, forbid_entities=True,
+                                          forbid_external=True)
+    except DefusedXmlException as error:
+        raise BadInput(f"the URDF was refused: it declares XML entities or external references "
+                       f"({type(error).__name__}), which an upload may not use",
+                       code="xml_entities_refused") from None
+    except SafeElementTree.ParseError as error:
+        raise BadInput(f"the URDF is not well-formed XML: {error}", code="bad_urdf") from None
+    if root.tag != "robot":
+        raise BadInput(f"a URDF's root element is <robot>, not <{root.tag}>", code="bad_urdf")
+    return root
 
 
 def default_base_iri(robot_name: str) -> str:
