@@ -113,3 +113,43 @@ def robot_info_command(description: str, laser: str | None, joints: tuple[str, .
     click.echo(f"laser height  {info.laser.height:.3f} m")
     click.echo("bounding box  x [{:.3f}, {:.3f}]  y [{:.3f}, {:.3f}]  z [{:.3f}, {:.3f}] m".format(
         low[0], high[0], low[1], high[1], low[2], high[2]))
+
+
+@main.command("validate")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--format", "output_format", type=click.Choice(["text", "json"]), default="text",
+              show_default=True, help="text: one finding a line, for people; json: one array of reports.")
+def validate_command(files: tuple[str, ...], output_format: str) -> None:
+    """Check robot descriptions (URDF or SRDL) for ontology authors.
+
+    Exit status: 0 valid (warnings allowed), 1 errors found, 2 a file cannot be read as
+    RDF or URDF at all.
+    """
+    import json
+    from pathlib import Path
+
+    from kb.validate import validate_description
+
+    results: list[dict] = []
+    unreadable = errors = 0
+    for name in files:
+        try:
+            report = validate_description(Path(name).read_bytes(), name)
+        except (RoboEarthError, OSError) as error:
+            unreadable += 1
+            message = error.message if isinstance(error, RoboEarthError) else str(error)
+            code = error.code if isinstance(error, RoboEarthError) else "unreadable_file"
+            results.append({"file": name, "error": {"code": code, "message": message}})
+            if output_format == "text":
+                click.echo(f"{name}: cannot be read: {message}", err=True)
+            continue
+        errors += report.errors
+        results.append(report.to_json())
+        if output_format == "text":
+            for finding in report.findings:
+                subject = " ".join(part for part in (finding.individual, finding.property) if part)
+                click.echo(f"{name}: {finding.severity} [{finding.check}] {subject}\n    {finding.message}")
+            click.echo(f"{name}: {report.errors} error(s), {report.warnings} warning(s)")
+    if output_format == "json":
+        click.echo(json.dumps(results, indent=2))
+    raise SystemExit(2 if unreadable else 1 if errors else 0)
