@@ -351,7 +351,7 @@ def _structure(store: OxigraphStore) -> _Structure:
             robots.append(robot)
         robot_roots.setdefault(robot, []).append(str(row["root"]))
     if not links:
-        findings.append(Finding("error", "reading", robots[0] if robots else "", str(SRDL2_COMP.UrdfLink),
+        findings.append(Finding("error", "reading", robots[0] if robots else "", str(RDF.type),
                                 "the description has no srdl2-comp:UrdfLink and no URDF joint: it is "
                                 "not an SRDL robot description; describe the robot's links and joints"))
         return _Structure(findings, False, robots)
