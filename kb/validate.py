@@ -6,40 +6,39 @@ would and reports every problem it finds, not only the first, as :class:`Finding
 misread it); a *warning* means it is suspicious but usable. A URDF is validated through the
 SRDL :func:`kb.urdf.read_urdf` makes of it, which is what ``urdf2srdl`` writes.
 
-The checks, by ``Finding.check``:
+The checks, by ``Finding.check`` (and how each is made):
 
-=====================  =========  ==========================================================
-check                  how        what
-=====================  =========  ==========================================================
-``shacl``              pyshacl    ``ontologies/srdl-shapes.ttl``: each joint has one parent
-                                  link, one child link and a URDF name; each pose matrix has
-                                  its sixteen entries as numbers; the robot names its root
-                                  link; each link has a URDF name (warning)
-``missing-link``,      tree walk  the joints make one tree (:func:`kb.robot_model.tree_problems`
-``single-parent``,                over the joint/link edges a SPARQL query reads)
-``single-root``,
-``cycle``
-``root-link``          SPARQL     the link the robot names is the tree's root
-``rigid-transform``    numpy      every matrix is a rigid transform to 1e-6: orthonormal
-                                  rotation with determinant +1, last row 0 0 0 1
-``relative-to``        SPARQL     each joint's matrix is ``knowrob:relativeTo`` the matrix of
-                                  its parent link's joint (KnowRob's Proprioception chain)
-``base-laser``         kinematics a base laser the service can find and reach (warning)
-``below-floor``        kinematics geometry more than 2 cm below the root link's frame at all
-                                  joints 0 (warning): the service takes that frame as the floor
-``functional-property`` reasoning a functional property with two different values (error:
-                                  OWL calls that inconsistent)
-``inferred-type``      reasoning  an individual the OWL 2 RL closure puts into a class
-                                  disjoint with one it has, by a domain or range (warning,
-                                  naming the triple that causes it)
-``reading``            the reader what the reader noticed (meshes of unknown extent, build
-                                  placeholders), or why it cannot build the robot (error)
-=====================  =========  ==========================================================
+- ``shacl`` (pyshacl, ``ontologies/srdl-shapes.ttl``): each joint has one parent link, one
+  child link and one URDF name; each pose matrix has its sixteen entries as numbers; the
+  robot names its root link; each link has a URDF name (a warning).
+- ``missing-link``, ``single-parent``, ``single-root``, ``cycle`` (a SPARQL query reads the
+  joint/link edges, :func:`kb.robot_model.tree_problems` walks them): the joints make one
+  tree.
+- ``root-link`` (SPARQL): the link the robot names is the tree's root; a description
+  without a robot individual gets a warning.
+- ``rigid-transform`` (numpy, all matrices at once): every matrix is a rigid transform to
+  1e-6, an orthonormal rotation with determinant +1 and last row 0 0 0 1.
+- ``relative-to`` (SPARQL): each joint's matrix is ``knowrob:relativeTo`` the matrix of its
+  parent link's joint, as in KnowRob's Proprioception chains.
+- ``joint-pose`` (the robot model): a joint without a pose, below which nothing can be placed.
+- ``base-laser`` (:mod:`kb.kinematics`, warning): no base laser the service can find and
+  place, or several at different heights.
+- ``below-floor`` (:mod:`kb.kinematics`, warning): collision geometry more than 2 cm below
+  the root link's frame at all joints 0; the service takes that frame as the floor.
+- ``functional-property`` (SPARQL over the validation axioms): a functional property with
+  two different values; OWL calls that inconsistent, so it is an error.
+- ``inferred-type`` (the OWL 2 RL closure, then SPARQL, warning): an individual the
+  reasoner puts into a class disjoint with one it has, because of a domain or range; the
+  finding names the triple that causes it.
+- ``reading`` (the SRDL or URDF reader): what the reader noticed (meshes of unknown extent,
+  build placeholders) as warnings, or why it cannot build the robot as an error.
 
 The reasoning uses ``ontologies/srdl.ttl`` and ``ontologies/srdl-validation.ttl`` (KnowRob's
 domains, ranges and functional properties, and the disjointness of links, joints, robots and
-matrices), with the `reasonable` OWL 2 RL reasoner of :mod:`kb.reasoning`. All queries run in
-an in-memory :class:`~kb.store.OxigraphStore`, so no check loops over triples in Python.
+matrices), with the `reasonable` OWL 2 RL reasoner of :mod:`kb.reasoning`. The checks are
+SPARQL queries over an in-memory :class:`~kb.store.OxigraphStore`, the reasoner, pyshacl or
+numpy; Python only makes one filtering pass to hand pyshacl and the reasoner the triples
+they need, and loops over findings, joints or matrices, never over triples.
 
 Untrusted input: the same readers as uploads (no DTD entity but plain internal ones, no
 external reference, the upload size limit); nothing but an unreadable file raises.
@@ -513,8 +512,8 @@ def _kinematics(model: RobotModel) -> list[Finding]:
                                    "on a fixed part of the body, or every map request must name the laser",
                   "ambiguous_laser": "; every map request must name one, or type only the base laser "
                                      "srdl2-comp:LaserScanner"}.get(error.code, "")
-        severity = "error" if error.code == "joint_without_pose" else "warning"
-        findings.append(Finding(severity, "base-laser", model.robot_iri, "", error.message + advice))
+        # A joint without a pose on the laser's chain is the joint-pose error below.
+        findings.append(Finding("warning", "base-laser", model.robot_iri, "", error.message + advice))
     poses, missing = kinematics.link_poses(model, {})
     for name in missing:
         joint = model.joints[name]

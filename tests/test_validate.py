@@ -254,6 +254,28 @@ def test_a_matrix_without_relative_to_is_a_warning():
 
 # -- kinematics -------------------------------------------------------------------------------
 
+def test_a_joint_without_a_pose_is_found():
+    def no_pose(graph):
+        event = M.Proprioception_mobile_base_laser_joint
+        graph.remove((event, None, None))
+
+    report = validate_description(mobile_srdl(no_pose))
+    (pose,) = findings(report, "joint-pose")
+    assert (pose.severity, pose.individual) == ("error", str(LASER_JOINT))
+    # The laser hangs below it, so the service cannot place it either.
+    assert findings(report, "base-laser")[0].severity == "warning"
+
+
+def test_a_description_without_a_robot_individual_gets_a_warning():
+    def anonymous(graph):
+        graph.remove((ROBOT, None, None))
+
+    report = validate_description(mobile_srdl(anonymous))
+    (robot,) = findings(report, "root-link")
+    assert robot.severity == "warning" and "names no robot individual" in robot.message
+    assert report.errors == 0
+
+
 def test_a_robot_without_a_base_laser_gets_a_warning():
     armless = urdf(["base_footprint", ("body", box())], [{"name": "body_joint", "parent": "base_footprint",
                                                         "child": "body", "xyz": "0 0 0.1"}], name="blind")
@@ -437,3 +459,19 @@ def test_baxters_and_huskys_low_links_are_the_ones_worked_out_by_hand():
     assert {f.individual.split("#")[-1] for f in findings(husky, "below-floor")} == {
         f"husky_{side}_wheel_link" for side in ("front_left", "front_right", "rear_left", "rear_right")}
     assert all("z = -0.132 m" in f.message for f in findings(husky, "below-floor"))
+
+
+@pytest.mark.parametrize("name, errors, warnings", [
+    # The RoboEarth-era build of the same PR2: the same two clashes, one more unresolved
+    # placeholder (@SRDL_PACKAGE_PATH@) among the reading warnings.
+    ("srdl/knowrob_groovy/PR2.owl.in", {"pr2_base_footprint box_size", "pr2_head_mount_prosilica_link cameraName"},
+     {"inferred-type": 1, "reading": 36}),
+    # KnowRob's Pioneer (its robot individual is called ari_robot1 there).
+    ("srdl/knowrob_indigo/pioneer.owl", set(), {"inferred-type": 1}),
+])
+def test_the_other_shared_srdl_robots(name, errors, warnings):
+    path = shared_file(name)
+    report = validate_description(path.read_bytes(), path.name)
+    assert {f"{f.individual.split('#')[-1]} {f.property.split('#')[-1]}"
+            for f in findings(report, severity="error")} == errors
+    assert dict(Counter(f.check for f in findings(report, severity="warning"))) == warnings
