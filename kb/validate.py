@@ -232,11 +232,14 @@ def _shape_paths() -> frozenset:
     return frozenset(path for path in paths if isinstance(path, URIRef))
 
 
-_FOUND = {"MinCountConstraintComponent": "has none",
-          "MaxCountConstraintComponent": "has more than one",
-          "PatternConstraintComponent": "has {value!r}, not a number",
-          "NodeKindConstraintComponent": "has {value!r}, of the wrong kind",
-          "ClassConstraintComponent": "names {value}, which is not typed as required"}
+# What a SHACL result found, by constraint component; {path} is the property, {value} the value.
+_FOUND = {"MinCountConstraintComponent": "has no {path}",
+          "MaxCountConstraintComponent": "has more than one {path}",
+          "PatternConstraintComponent": "has {path} {value!r}, which is not a number",
+          "NodeKindConstraintComponent": "has {path} {value!r}, of the wrong kind (an IRI or a literal)",
+          "ClassConstraintComponent": "has {path} {value}, which is not of the class required"}
+_FOUND_INVERSE = {"MinCountConstraintComponent": "is the object of no {path} triple",
+                  "MaxCountConstraintComponent": "is the object of more than one {path} triple (inverse path)"}
 
 
 def _shacl(triples: list[Triple]) -> list[Finding]:
@@ -264,9 +267,10 @@ def _shacl(triples: list[Triple]) -> list[Finding]:
         inverse = results.value(path, sh["inversePath"]) if path is not None else None
         prop = str(inverse if inverse is not None else path) if path is not None else ""
         component = str(results.value(result, sh["sourceConstraintComponent"])).removeprefix(_SH)
-        found = _FOUND.get(component, "does not conform").format(value=str(results.value(result, sh["value"])))
-        what = ("inverse " if inverse is not None else "") + _short(prop)
-        message = f"{_short(focus)} {found} for {what}: {results.value(result, sh['resultMessage'])}"
+        templates = _FOUND_INVERSE if inverse is not None else _FOUND
+        found = templates.get(component, "does not conform for {path}").format(
+            path=_short(prop), value=str(results.value(result, sh["value"])))
+        message = f"{_short(focus)} {found}: {results.value(result, sh['resultMessage'])}"
         severity = "error" if results.value(result, sh["resultSeverity"]) == URIRef(_SH + "Violation") else "warning"
         findings.append(Finding(severity, "shacl", focus, prop, message))
     return findings
@@ -355,9 +359,12 @@ def _structure(store: OxigraphStore) -> _Structure:
                                 "not an SRDL robot description; describe the robot's links and joints"))
         return _Structure(findings, False, robots)
     root, problems = tree_problems(links, joints)
+    named_roots = {link for named in robot_roots.values() for link in named}
     for problem in problems:
-        individual = problem.joints[-1] if problem.kind in ("missing-link", "two-parents", "self-loop") \
-            else problem.links[0]
+        if problem.kind in ("missing-link", "two-parents", "self-loop"):
+            individual = problem.joints[-1]
+        else:  # the loose root rather than the one the robot names
+            individual = next((link for link in problem.links if link not in named_roots), problem.links[0])
         prop = str(SRDL2_COMP.succeedingLink) if problem.joints else ""
         findings.append(Finding("error", _TREE_CHECKS[problem.kind], individual, prop,
                                 f"{problem.message}: {_TREE_ADVICE[problem.kind]}"))

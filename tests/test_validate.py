@@ -115,7 +115,7 @@ def test_a_cycle_apart_from_the_tree_is_found_and_names_its_links():
 def test_two_roots_are_found_and_named():
     report = validate_description(mobile_srdl(lambda g: add_link(g, "orphan")))
     (roots,) = findings(report, "single-root")
-    assert roots.severity == "error"
+    assert (roots.severity, roots.individual) == ("error", str(M.mobile_orphan))
     assert "2 root links" in roots.message
     assert str(M.mobile_orphan) in roots.message and str(BASE_FOOTPRINT) in roots.message
 
@@ -131,7 +131,7 @@ def test_a_missing_child_link_is_found_by_shacl():
     shacl = [f for f in findings(report, "shacl")
              if f.individual == str(LASER_JOINT) and f.property == str(SRDL2_COMP.succeedingLink)]
     assert len(shacl) == 1 and shacl[0].severity == "error"
-    assert "has none" in shacl[0].message and "child link" in shacl[0].message
+    assert "has no srdl2-comp:succeedingLink" in shacl[0].message and "child link" in shacl[0].message
     # The laser link it carried is now loose: a second root, which is true.
     assert str(LASER) in findings(report, "single-root")[0].message
 
@@ -139,7 +139,8 @@ def test_a_missing_child_link_is_found_by_shacl():
 def test_a_missing_parent_link_is_found_by_shacl():
     report = validate_description(mobile_srdl(lambda g: g.remove((BASE_LINK, SRDL2_COMP.succeedingJoint, MAST_JOINT))))
     (shacl,) = [f for f in findings(report, "shacl") if f.individual == str(MAST_JOINT)]
-    assert shacl.property == str(SRDL2_COMP.succeedingJoint) and "inverse" in shacl.message
+    assert shacl.property == str(SRDL2_COMP.succeedingJoint)
+    assert "is the object of no srdl2-comp:succeedingJoint triple" in shacl.message
     assert "parent link" in shacl.message
 
 
@@ -208,7 +209,7 @@ def test_a_missing_matrix_entry_is_found_by_shacl():
     shacl = findings(report, "shacl")
     assert [(f.individual, f.property, f.severity) for f in shacl] == [
         (str(matrix_of(MAST_JOINT)), str(KNOWROB.m23), "error")]
-    assert "m23" in shacl[0].message and "has none" in shacl[0].message
+    assert "has no knowrob:m23" in shacl[0].message
     assert findings(report, "rigid-transform") == []  # an incomplete matrix is not judged twice
 
 
