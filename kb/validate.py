@@ -23,6 +23,8 @@ The checks, by ``Finding.check`` (and how each is made):
 - ``joint-pose`` (the robot model): a joint without a pose, below which nothing can be placed.
 - ``base-laser`` (:mod:`kb.kinematics`, warning): no base laser the service can find and
   place, or several at different heights.
+- ``unknown-extent`` (the robot model, warning): collision geometry (a mesh not found or
+  not readable) the bounding box must leave out.
 - ``below-floor`` (:mod:`kb.kinematics`, warning): collision geometry more than 2 cm below
   the root link's frame at all joints 0; the service takes that frame as the floor.
 - ``functional-property`` (SPARQL over the validation axioms): a functional property with
@@ -199,8 +201,10 @@ def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel
                                         f"the service cannot read this robot: {error.message}"))
         if model is not None:
             findings += _kinematics(model)
+            # The unknown-extent check names each such link; the reader's words on the same
+            # meshes would only repeat it.
             findings += [Finding("warning", "reading", model.robot_iri, "", warning)
-                         for warning in model.warnings]
+                         for warning in model.warnings if not ("mesh" in warning and "extent" in warning)]
         else:
             findings += [Finding("warning", "reading", robot, "", warning) for warning in reading_warnings]
         findings += _reasoning(store, triples, structure.robots)
@@ -528,6 +532,17 @@ def _kinematics(model: RobotModel) -> list[Finding]:
             "error", "joint-pose", joint.iri or name, str(KNOWROB.eventOccursAt),
             f"joint {name!r} has no pose (no knowrob:orientation matrix and no Proprioception event), "
             f"so nothing below it can be placed; give it a knowrob:RotationMatrix3D"))
+    for name, link in model.links.items():
+        unknown = [shape for shape in link.shapes if shape.box_min is None]
+        if unknown:
+            files = ", ".join(sorted({shape.mesh or shape.kind for shape in unknown}))
+            prop = RE.collisionShape if unknown[0].iri else SRDL2_COMP.mesh_filename
+            findings.append(Finding(
+                "warning", "unknown-extent", link.iri or name, str(prop),
+                f"link {name!r} has collision geometry of unknown extent ({files}): it is left out "
+                "of the robot's bounding box, so maps may miss it. Give the shape its box "
+                "(re:minX ... re:maxZ, which urdf2srdl writes when it can read the mesh) or a "
+                "primitive (srdl2-comp:box_size, cylinder_radius and cylinder_length)"))
     extents = kinematics.link_extents(model, poses)
     for name, extent in sorted(extents.items(), key=lambda item: item[1][0, 2]):
         lowest = float(extent[0, 2])

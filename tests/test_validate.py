@@ -405,16 +405,19 @@ def test_knowrobs_pr2_robot_is_inferred_to_be_a_joint(pr2_report):
 def test_knowrobs_pr2_other_warnings_are_its_meshes_of_unknown_extent(pr2_report):
     others = [f for f in pr2_report.findings if f.check not in ("functional-property", "inferred-type")]
     # KnowRob's PR2 names its collision meshes by package:// path only; none can be read.
-    assert others and {f.check for f in others} == {"reading"}
-    assert all(f.severity == "warning" and "has an unknown extent" in f.message for f in others)
-    assert len(others) == 35
+    assert {f.check for f in others} == {"unknown-extent"} and len(others) == 35
+    assert all(f.severity == "warning" and f.individual.startswith(PR2) and
+               f.property == str(SRDL2_COMP.mesh_filename) and "(package://" in f.message
+               for f in others)
+    (base,) = [f for f in others if f.individual == PR2 + "pr2_base_link"]
+    assert "base_v0/base.dae" in base.message
 
 
 #: Per URDF of the shared data: the warnings validate reports on urdf2srdl's output beside
 #: the robot-is-a-joint one, each checked by hand against the URDF.
 URDF_WARNINGS = {
-    # Meshes of package pr2_description, which the shared data does not hold.
-    "pr2.urdf": {"reading": 37},
+    # 37 links with meshes of package pr2_description, which the shared data does not hold.
+    "pr2.urdf": {"unknown-extent": 37},
     "ari.urdf": {},
     # No laser at all (its *_hand_range links are IR range sensors on the arms); its root
     # "base" is at the top of the pedestal: the pedestal box (0.3 m high at z -0.775)
@@ -425,7 +428,7 @@ URDF_WARNINGS = {
     # No laser; root base_link sits 0.13228 m up (its child base_footprint is on the
     # ground): the four wheels (radius 0.1651 at z 0.03282) reach -0.132 m. top_plate.dae
     # is not in the shared data.
-    "husky.urdf": {"base-laser": 1, "below-floor": 4, "reading": 1},
+    "husky.urdf": {"base-laser": 1, "below-floor": 4, "unknown-extent": 1},
     # Every collision mesh of the moveit copy is beside it.
     "pr2_moveit/urdf/robot.xml": {},
 }
@@ -446,8 +449,8 @@ def test_every_shared_urdf_validates_with_only_true_warnings(name):
     assert dict(counts) == URDF_WARNINGS[name]
     root_iri = model.links[model.root].iri
     assert the_robot_is_a_joint(findings(report, "inferred-type")[0], model.robot_iri, root_iri)
-    for finding in findings(report, "reading"):
-        assert "has an unknown extent" in finding.message
+    for finding in findings(report, "unknown-extent"):
+        assert "package://" in finding.message and finding.individual.startswith(model.robot_iri.rsplit("#", 1)[0])
     for finding in findings(report, "below-floor"):
         assert float(finding.message.split("z = ")[1].split(" m")[0]) < -0.02
 
@@ -463,10 +466,10 @@ def test_baxters_and_huskys_low_links_are_the_ones_worked_out_by_hand():
 
 
 @pytest.mark.parametrize("name, errors, warnings", [
-    # The RoboEarth-era build of the same PR2: the same two clashes, one more unresolved
-    # placeholder (@SRDL_PACKAGE_PATH@) among the reading warnings.
+    # The RoboEarth-era build of the same PR2: the same two clashes and meshes, and an
+    # unresolved build placeholder (@SRDL_PACKAGE_PATH@).
     ("srdl/knowrob_groovy/PR2.owl.in", {"pr2_base_footprint box_size", "pr2_head_mount_prosilica_link cameraName"},
-     {"inferred-type": 1, "reading": 36}),
+     {"inferred-type": 1, "unknown-extent": 35, "reading": 1}),
     # KnowRob's Pioneer (its robot individual is called ari_robot1 there).
     ("srdl/knowrob_indigo/pioneer.owl", set(), {"inferred-type": 1}),
 ])

@@ -88,7 +88,7 @@ def test_knowrobs_pr2_exits_1_naming_both_problems(runner):
     assert result.exit_code == 1
     (report,) = json.loads(result.output)
     problems = {(f["check"], f["individual"].split("#")[-1], f["property"].split("#")[-1])
-                for f in report["findings"] if f["check"] != "reading"}
+                for f in report["findings"] if f["check"] != "unknown-extent"}
     assert problems == {("functional-property", "pr2_base_footprint", "box_size"),
                         ("functional-property", "pr2_head_mount_prosilica_link", "cameraName"),
                         ("inferred-type", "PR2Robot1", "succeedingLink")}
