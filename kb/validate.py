@@ -290,13 +290,12 @@ class _Structure:
 
 
 _EDGES = _PREFIXES + """
-SELECT ?node ?role ?parent ?child WHERE {
+SELECT ?node ?parent ?child WHERE {
   {
     SELECT DISTINCT ?node WHERE {
       { ?node a/rdfs:subClassOf* srdl2-comp:UrdfJoint } UNION { ?link srdl2-comp:succeedingJoint ?node }
     }
   }
-  BIND("joint" AS ?role)
   OPTIONAL { ?parent srdl2-comp:succeedingJoint ?node }
   OPTIONAL { ?node srdl2-comp:succeedingLink ?child }
 }
