@@ -33,8 +33,10 @@ from kb.errors import BadInput
 from kb.octomap import OctoMap, occupancy_log_odds
 
 #: Most cells a grid (extracted or uploaded) may have: 50 M, e.g. 7000 x 7000, 350 m a
-#: side at 5 cm. Extraction needs about 6 bytes a cell at its peak, so this keeps a map
-#: from a few far-apart leaves from allocating more than ~300 MB; it is refused instead.
+#: side at 5 cm. Extraction needs at most 5 bytes a cell (the int8 grid, and an int32
+#: difference array when the map has pruned blocks wider than 8 voxels), so a map from
+#: a few far-apart leaves allocates at most ~250 MB and about a second; past the cap it
+#: is refused instead.
 MAX_GRID_CELLS = 50_000_000
 
 #: The tolerance of layer arithmetic, in layers, so that 1.6 / 0.08 is layer 20.
@@ -190,13 +192,17 @@ def project_layers(octomap: OctoMap, first_layer: int, last_layer: int,
     first = max(int(first_layer), -(1 << 20))
     last = min(int(last_layer), 1 << 20)
     cells = np.full((rows, cols), UNKNOWN, np.int8)
-    for occupied in (True, False):  # occupied first: free never overwrites it
-        # calloc'd: pages no large leaf touches cost nothing
+    # Only maps with pruned blocks wider than _DIRECT_EDGE need the difference array;
+    # one serves both passes.
+    difference = None
+    if (octomap.size > _DIRECT_EDGE).any():
         difference = np.zeros((rows + 1, cols + 1), np.int32)
+    for occupied in (True, False):  # occupied first: free never overwrites it
         if _paint_columns(octomap.origin, octomap.size, octomap.log_odds, occupied_log_odds,
-                          occupied, first, last, int(low[0]), int(low[1]), cells, difference):
+                          occupied, first, last, int(low[0]), int(low[1]), cells,
+                          _NO_DIFFERENCE if difference is None else difference):
             _paint_covered(difference, cells, OCCUPIED if occupied else FREE)
-        del difference
+            difference.fill(0)
     origin = (float(low[0] * octomap.resolution), float(low[1] * octomap.resolution), 0.0)
     return OccupancyGrid(cells, float(octomap.resolution), origin)
 
@@ -204,6 +210,7 @@ def project_layers(octomap: OctoMap, first_layer: int, last_layer: int,
 #: Leaves up to this edge (voxels) paint their cells one by one; larger ones go through
 #: a 2D difference array, so a few huge pruned blocks cost four steps each, not their area.
 _DIRECT_EDGE = 8
+_NO_DIFFERENCE = np.zeros((1, 1), np.int32)  # stands in when no leaf is wider
 
 
 @kernel
@@ -216,6 +223,7 @@ def _paint_columns(origin, size, log_odds, occupied_log_odds, occupied, first, l
     rows, cols = cells.shape
     mark = OCCUPIED if occupied else FREE
     large = False
+    has_difference = difference.shape[0] == rows + 1 and difference.shape[1] == cols + 1
     for leaf in range(size.shape[0]):
         z = np.int64(origin[leaf, 2])
         edge = np.int64(size[leaf])
@@ -225,7 +233,7 @@ def _paint_columns(origin, size, log_odds, occupied_log_odds, occupied, first, l
         y0 = np.int64(origin[leaf, 1]) - y_low
         if x0 < 0 or y0 < 0 or x0 + edge > cols or y0 + edge > rows:
             continue  # cannot happen for a grid from voxel_bounds; never write outside
-        if edge <= _DIRECT_EDGE:
+        if edge <= _DIRECT_EDGE or not has_difference:
             for r in range(y0, y0 + edge):
                 for c in range(x0, x0 + edge):
                     if cells[r, c] != OCCUPIED:
