@@ -12,9 +12,9 @@ For each file it prints, as medians of ``--repeat`` runs in this one process:
   navigation map over [0.05, 1.5) m, and writing both as PGM + YAML;
 - their ratio (the issue asks for at most 0.5 on fr_campus.bt), and the peak of
   Python-traced memory (numpy arrays) during one ``ours`` run;
-- the wall time of the whole ``roboearth extract`` process for the same two maps,
-  after one warm-up run that fills numba's on-disk cache (the first, cold, run is
-  printed too), and the peak RSS of those processes.
+- the wall time of the whole ``roboearth extract`` process for the same two maps, after
+  one cold run that compiles the kernels into an empty numba cache of its own
+  (``NUMBA_CACHE_DIR``; printed too), and the peak RSS of those processes.
 """
 
 from __future__ import annotations
@@ -64,9 +64,10 @@ def ours(path: Path, out: Path) -> None:
         (out / f"{name}.yaml").write_bytes(to_yaml(grid, f"{name}.pgm"))
 
 
-def extract_command() -> tuple[list[str], dict]:
+def extract_command(numba_cache: Path) -> tuple[list[str], dict]:
     script = Path(sys.executable).with_name("roboearth")
-    env = {**os.environ, "PYTHONPATH": str(REPOSITORY)}
+    # A numba cache of this run's own, empty at first: the cold run really compiles.
+    env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "NUMBA_CACHE_DIR": str(numba_cache)}
     if script.exists():
         return [str(script)], env
     return [sys.executable, "-c", "from server.cli import main; main()"], env
@@ -74,7 +75,7 @@ def extract_command() -> tuple[list[str], dict]:
 
 def extract_process(path: Path, out: Path) -> tuple[float, float]:
     """Wall seconds and peak RSS (MB) of one ``roboearth extract`` process."""
-    command, env = extract_command()
+    command, env = extract_command(out / "numba-cache")
     started = time.perf_counter()
     child = subprocess.Popen([*command, "extract", str(path), "--height", str(HEIGHT), "--min-z",
                               str(MIN_Z), "--max-z", str(MAX_Z), "-o", str(out / "cli")],
@@ -123,7 +124,8 @@ def main() -> None:
                   f"{rss:>13.0f}")
     print("ours = read + decode + localization + navigation map + write PGM/YAML, in process;")
     print("ours peak = Python-traced (numpy) memory of one such run; process = the whole")
-    print("roboearth extract command for both maps, after the cold run that fills numba's cache.")
+    print("roboearth extract command for both maps, after the cold run that compiled the")
+    print("kernels into an empty numba cache (only the first file's cold run compiles).")
 
 
 if __name__ == "__main__":

@@ -228,6 +228,7 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
     leaves written)``.
     """
     n = buf.shape[0]
+    capacity = min(origin.shape[0], size.shape[0], log_odds.shape[0])
     corner = np.empty((_STACK, 3), np.int64)
     level = np.empty(_STACK, np.int64)
     corner[0, 0] = -32768
@@ -248,6 +249,8 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
         pos += 2
         if code == 0:
             # octomap makes it a leaf with getMaxChildLogOdds() of no children.
+            if leaves == capacity:
+                return _TRUNCATED, r, leaves
             origin[leaves, 0] = x
             origin[leaves, 1] = y
             origin[leaves, 2] = z
@@ -261,6 +264,8 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
         for i in range(8):
             kind = (code >> (2 * i)) & 3
             if kind == 1 or kind == 2:
+                if leaves == capacity:  # never past the arrays, whatever the count said
+                    return _TRUNCATED, r, leaves
                 origin[leaves, 0] = x + half * (i & 1)
                 origin[leaves, 1] = y + half * ((i >> 1) & 1)
                 origin[leaves, 2] = z + half * ((i >> 2) & 1)
@@ -289,6 +294,7 @@ def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
     data is decoded afterwards by numpy). Returns ``(status, record index, leaves)``.
     """
     n = buf.shape[0]
+    capacity = min(origin.shape[0], size.shape[0], record.shape[0])
     corner = np.empty((_STACK, 3), np.int64)
     level = np.empty(_STACK, np.int64)
     corner[0, 0] = -32768
@@ -307,6 +313,8 @@ def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
         depth = level[top]
         mask = np.int64(buf[pos + step - 1])
         if mask == 0:
+            if leaves == capacity:  # never past the arrays, whatever the count said
+                return _TRUNCATED, r, leaves
             origin[leaves, 0] = x
             origin[leaves, 1] = y
             origin[leaves, 2] = z

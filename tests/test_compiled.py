@@ -1,0 +1,37 @@
+"""kb.compiled: kernels compile lazily, and still work where no cache can be written."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from kb.compiled import kernel
+
+
+def test_kernel_compiles_on_first_call():
+    @kernel
+    def total(values):
+        result = 0
+        for value in values:
+            result += value
+        return result
+
+    assert total.python(np.arange(4)) == 6
+    assert total(np.arange(5)) == 10
+
+
+def test_kernel_without_any_writable_cache_location(monkeypatch):
+    real_njit = numba.njit
+
+    def njit(*args, cache=False, **options):
+        if cache:  # what numba raises when neither __pycache__ nor a user cache is writable
+            raise RuntimeError("cannot cache function 'twice': no locator available for file 'x'")
+        return real_njit(*args, **options)
+
+    monkeypatch.setattr(numba, "njit", njit)
+
+    @kernel
+    def twice(value):
+        return 2 * value
+
+    assert twice(21) == 42
