@@ -14,17 +14,21 @@ Kernels must check every index they use themselves: numba does not bounds-check.
 from __future__ import annotations
 
 import functools
+import threading
 
 
 def kernel(function):
     """Decorate a function to be compiled by numba on first call (and cached on disk)."""
     compiled = None
+    lock = threading.Lock()  # the service decodes in several threads
 
     @functools.wraps(function)
     def call(*args):
         nonlocal compiled
         if compiled is None:
-            compiled = _compile(function)
+            with lock:
+                if compiled is None:
+                    compiled = _compile(function)
         return compiled(*args)
 
     call.python = function  # the plain Python version, for reading and debugging

@@ -286,15 +286,18 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
 
 
 @kernel
-def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
+def _fill_ot_leaves(buf, pos, step, records, origin, size, bits, color):
     """Walk ``records`` ``.ot`` node records of ``step`` bytes (data, then the child
     byte) from ``buf[pos]``, the root's.
 
-    Writes each leaf's lower corner, size and the offset of its record in ``buf`` (its
-    data is decoded afterwards by numpy). Returns ``(status, record index, leaves)``.
+    Writes each leaf's lower corner, size, the 32 bits of its little-endian float32
+    log-odds (``bits``, viewed as float32 afterwards), and, when ``color`` has a row per
+    leaf, the r, g, b bytes that follow the log-odds. Returns ``(status, record index,
+    leaves)``.
     """
     n = buf.shape[0]
-    capacity = min(origin.shape[0], size.shape[0], record.shape[0])
+    capacity = min(origin.shape[0], size.shape[0], bits.shape[0])
+    with_color = color.shape[0] == capacity
     corner = np.empty((_STACK, 3), np.int64)
     level = np.empty(_STACK, np.int64)
     corner[0, 0] = -32768
@@ -319,7 +322,12 @@ def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
             origin[leaves, 1] = y
             origin[leaves, 2] = z
             size[leaves] = np.int64(1) << (TREE_DEPTH - depth)
-            record[leaves] = pos
+            bits[leaves] = (np.uint32(buf[pos]) | (np.uint32(buf[pos + 1]) << 8)
+                            | (np.uint32(buf[pos + 2]) << 16) | (np.uint32(buf[pos + 3]) << 24))
+            if with_color and step >= 8:
+                color[leaves, 0] = buf[pos + 4]
+                color[leaves, 1] = buf[pos + 5]
+                color[leaves, 2] = buf[pos + 6]
             leaves += 1
         elif depth == TREE_DEPTH:
             return _TOO_DEEP, r, leaves
@@ -578,16 +586,16 @@ def _read_ot_stream(data: bytes, start: int, declared_size: int, resolution: flo
     _check_stream(declared_size, records, start + step * records, len(data))
     origin = np.empty((leaves, 3), np.int32)
     size = np.empty(leaves, np.int32)
-    record = np.empty(leaves, np.int64)
-    status, at, _ = _fill_ot_leaves(buf, start, step, records, origin, size, record)
+    bits = np.empty(leaves, np.uint32)
+    color = np.empty((leaves if tree_type == "ColorOcTree" else 0, 3), np.uint8)
+    status, at, _ = _fill_ot_leaves(buf, start, step, records, origin, size, bits, color)
     _check_fill(status, at, start + step * at)
-    # Gather each leaf's 4 log-odds bytes (unaligned) and view them as little-endian float32.
-    log_odds = buf[record[:, None] + np.arange(4)].view("<f4").reshape(-1).astype(np.float32)
+    log_odds = bits.view("<f4")  # the file's float32, as written (little-endian, as octomap's)
     nan = np.flatnonzero(np.isnan(log_odds))
     if nan.size:
-        raise BadInput(f"OctoMap leaf at byte {int(record[nan[0]])} has a NaN log-odds",
+        raise BadInput(f"OctoMap leaf {int(nan[0])} (depth-first) has a NaN log-odds",
                        code="bad_octomap")
-    color = buf[record[:, None] + np.arange(4, 7)] if tree_type == "ColorOcTree" else None
+    color = color if tree_type == "ColorOcTree" else None
     return OctoMap(float(resolution), tree_type, origin, size, log_odds, color)
 
 
