@@ -72,6 +72,20 @@ class OccupancyGrid:
     resolution: float
     origin: tuple[float, float, float]
 
+    def __post_init__(self) -> None:
+        cells = np.ascontiguousarray(self.cells, dtype=np.int8)
+        if cells.ndim != 2:
+            raise BadInput(f"grid cells must be a 2-D array, got shape {cells.shape}")
+        resolution = _resolution(self.resolution)
+        try:
+            origin = tuple(float(value) for value in self.origin)
+        except (TypeError, ValueError):
+            raise BadInput(f"grid origin must be (x, y, yaw), got {self.origin!r}") from None
+        if len(origin) != 3 or not all(math.isfinite(value) for value in origin):
+            raise BadInput(f"grid origin must be 3 finite numbers (x, y, yaw), got {self.origin!r}")
+        for name, value in (("cells", cells), ("resolution", resolution), ("origin", origin)):
+            object.__setattr__(self, name, value)
+
     @property
     def rows(self) -> int:
         return int(self.cells.shape[0])

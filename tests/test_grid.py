@@ -325,3 +325,15 @@ def test_occupancy_grid_counts():
     grid = OccupancyGrid(np.array([[100, 0], [-1, -1]], np.int8), 0.1, (0.0, 0.0, 0.0))
     assert grid.counts() == {"occupied": 1, "free": 1, "unknown": 2}
     assert (grid.rows, grid.cols) == (2, 2)
+
+
+@pytest.mark.parametrize(("cells", "resolution", "origin", "message"), [
+    (np.zeros(3), 0.1, (0, 0, 0), "2-D"),
+    (np.zeros((2, 2)), 0.0, (0, 0, 0), "resolution"),
+    (np.zeros((2, 2)), 0.1, (0, 0), "origin"),
+    (np.zeros((2, 2)), 0.1, (0, math.nan, 0), "origin"),
+    (np.zeros((2, 2)), 0.1, None, "origin"),
+])
+def test_occupancy_grid_is_validated(cells, resolution, origin, message):
+    with pytest.raises(BadInput, match=message):
+        OccupancyGrid(cells, resolution, origin)
