@@ -35,3 +35,16 @@ def test_kernel_without_any_writable_cache_location(monkeypatch):
         return 2 * value
 
     assert twice(21) == 42
+
+
+def test_importing_the_numeric_modules_does_not_import_numba():
+    # Commands and requests that never decode a map must not pay numba's start-up.
+    import subprocess
+    import sys
+
+    from tests.conftest import REPOSITORY
+
+    code = "import sys, kb.octomap, kb.grid, server.cli; print('numba' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=REPOSITORY, check=True)
+    assert done.stdout.strip() == "False"
