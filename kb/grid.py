@@ -203,8 +203,8 @@ def project_layers(octomap: OctoMap, first_layer: int, last_layer: int,
                        "this service makes", code="grid_too_large")
 
     # Layers beyond the key range select nothing; clipping keeps the int64 arithmetic safe.
-    first = max(int(first_layer), -(1 << 20))
-    last = min(int(last_layer), 1 << 20)
+    first = min(max(int(first_layer), -(1 << 20)), 1 << 20)
+    last = min(max(int(last_layer), -(1 << 20)), 1 << 20)
     cells = np.full((rows, cols), UNKNOWN, np.int8)
     # Only maps with pruned blocks wider than _DIRECT_EDGE need the difference array;
     # one serves both passes.

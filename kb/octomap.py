@@ -1,8 +1,9 @@
 """OctoMap files in and out: ``.bt`` and ``.ot`` decoded into a flat table of leaves.
 
 An OctoMap is an octree over a cube of 2**16 voxels a side. This module never builds
-the tree: it walks the file's node stream once (a compiled kernel, the walk is
-inherently sequential) and keeps only the leaves, as numpy arrays.
+the tree: compiled kernels walk the file's depth-first node stream (the walk is
+inherently sequential), one pass to count and check it, one to fill the leaf table,
+and only the leaves are kept, as numpy arrays.
 
 Axis convention, used by every function here and in :mod:`kb.grid`: a *voxel index*
 ``i`` along x, y or z is octomap's key minus 32768, and spans ``[i * res, (i + 1) * res)``
@@ -10,7 +11,7 @@ metres. A leaf at depth ``d`` (0 = root, 16 = one voxel) is an aligned cube of
 ``2**(16 - d)`` voxels a side; :attr:`OctoMap.origin` holds the voxel index of its
 lower corner and :attr:`OctoMap.size` that edge length in voxels.
 
-Formats read, all by content (never by file name), following octomap 1.9's readers:
+Formats read, all by content (never by file name), following octomap's own readers:
 
 - ``.bt`` (``AbstractOccupancyOcTree::readBinary``): the text header
   ``# Octomap OcTree binary file`` / ``id`` / ``size`` / ``res`` / ``data``, or the

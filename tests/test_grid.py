@@ -139,6 +139,12 @@ def test_negative_heights_and_origin():
                                    [U, U, U, F, F]])
 
 
+@pytest.mark.parametrize("height", [1e300, -1e300, 3276.8, -3276.9])
+def test_heights_beyond_the_tree_give_unknown_maps(height):
+    assert (localization_map(TINY, height).cells == U).all()
+    assert (navigation_map(TINY, height, height + abs(height) * 1e-3 + 1).cells == U).all()
+
+
 def test_threshold_decides_occupancy():
     mixed = OctoMap(0.1, "OcTree", [[0, 0, 0], [1, 0, 0]], [1, 1], [0.0, 1.0])
     np.testing.assert_array_equal(localization_map(mixed, 0.0).cells, [[O, O]])  # >= 0.5
