@@ -22,10 +22,11 @@ from kb.octomap import (
     read_octomap,
     write_bt,
 )
-from tests.conftest import shared_file
+from tests.conftest import shared_data_dir, shared_file
 from tests.octomap_reference import ReferenceLeaves, octomap_leaves
 
-SHARED_OCTOMAPS = [
+# The files SOURCES.md lists, plus whatever else is in the folder when the tests run.
+KNOWN_OCTOMAPS = [
     "wkentaro_test.bt",
     "simple_legacy_2010.bt",
     "velma_map.bt",
@@ -35,6 +36,10 @@ SHARED_OCTOMAPS = [
     "fr_078_tidyup.bt",
     "fr_campus.bt",
 ]
+_FOLDER = shared_data_dir() / "octomaps"
+SHARED_OCTOMAPS = sorted(set(KNOWN_OCTOMAPS) | (
+    {path.name for path in _FOLDER.iterdir() if path.suffix in (".bt", ".ot")}
+    if _FOLDER.is_dir() else set()))
 
 
 def sorted_leaves(octomap: OctoMap) -> ReferenceLeaves:
