@@ -1,8 +1,9 @@
 """OctoMap files in and out: ``.bt`` and ``.ot`` decoded into a flat table of leaves.
 
 An OctoMap is an octree over a cube of 2**16 voxels a side. This module never builds
-the tree: it walks the file's node stream once (a compiled kernel, the walk is
-inherently sequential) and keeps only the leaves, as numpy arrays.
+the tree: compiled kernels walk the file's depth-first node stream (the walk is
+inherently sequential), one pass to count and check it, one to fill the leaf table,
+and only the leaves are kept, as numpy arrays.
 
 Axis convention, used by every function here and in :mod:`kb.grid`: a *voxel index*
 ``i`` along x, y or z is octomap's key minus 32768, and spans ``[i * res, (i + 1) * res)``
@@ -10,7 +11,7 @@ metres. A leaf at depth ``d`` (0 = root, 16 = one voxel) is an aligned cube of
 ``2**(16 - d)`` voxels a side; :attr:`OctoMap.origin` holds the voxel index of its
 lower corner and :attr:`OctoMap.size` that edge length in voxels.
 
-Formats read, all by content (never by file name), following octomap 1.9's readers:
+Formats read, all by content (never by file name), following octomap's own readers:
 
 - ``.bt`` (``AbstractOccupancyOcTree::readBinary``): the text header
   ``# Octomap OcTree binary file`` / ``id`` / ``size`` / ``res`` / ``data``, or the
@@ -228,6 +229,7 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
     leaves written)``.
     """
     n = buf.shape[0]
+    capacity = min(origin.shape[0], size.shape[0], log_odds.shape[0])
     corner = np.empty((_STACK, 3), np.int64)
     level = np.empty(_STACK, np.int64)
     corner[0, 0] = -32768
@@ -248,6 +250,8 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
         pos += 2
         if code == 0:
             # octomap makes it a leaf with getMaxChildLogOdds() of no children.
+            if leaves == capacity:
+                return _TRUNCATED, r, leaves
             origin[leaves, 0] = x
             origin[leaves, 1] = y
             origin[leaves, 2] = z
@@ -261,6 +265,8 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
         for i in range(8):
             kind = (code >> (2 * i)) & 3
             if kind == 1 or kind == 2:
+                if leaves == capacity:  # never past the arrays, whatever the count said
+                    return _TRUNCATED, r, leaves
                 origin[leaves, 0] = x + half * (i & 1)
                 origin[leaves, 1] = y + half * ((i >> 1) & 1)
                 origin[leaves, 2] = z + half * ((i >> 2) & 1)
@@ -281,14 +287,18 @@ def _fill_bt_leaves(buf, pos, records, origin, size, log_odds):
 
 
 @kernel
-def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
+def _fill_ot_leaves(buf, pos, step, records, origin, size, bits, color):
     """Walk ``records`` ``.ot`` node records of ``step`` bytes (data, then the child
     byte) from ``buf[pos]``, the root's.
 
-    Writes each leaf's lower corner, size and the offset of its record in ``buf`` (its
-    data is decoded afterwards by numpy). Returns ``(status, record index, leaves)``.
+    Writes each leaf's lower corner, size, the 32 bits of its little-endian float32
+    log-odds (``bits``, viewed as float32 afterwards), and, when ``color`` has a row per
+    leaf, the r, g, b bytes that follow the log-odds. Returns ``(status, record index,
+    leaves)``.
     """
     n = buf.shape[0]
+    capacity = min(origin.shape[0], size.shape[0], bits.shape[0])
+    with_color = color.shape[0] == capacity
     corner = np.empty((_STACK, 3), np.int64)
     level = np.empty(_STACK, np.int64)
     corner[0, 0] = -32768
@@ -307,11 +317,18 @@ def _fill_ot_leaves(buf, pos, step, records, origin, size, record):
         depth = level[top]
         mask = np.int64(buf[pos + step - 1])
         if mask == 0:
+            if leaves == capacity:  # never past the arrays, whatever the count said
+                return _TRUNCATED, r, leaves
             origin[leaves, 0] = x
             origin[leaves, 1] = y
             origin[leaves, 2] = z
             size[leaves] = np.int64(1) << (TREE_DEPTH - depth)
-            record[leaves] = pos
+            bits[leaves] = (np.uint32(buf[pos]) | (np.uint32(buf[pos + 1]) << 8)
+                            | (np.uint32(buf[pos + 2]) << 16) | (np.uint32(buf[pos + 3]) << 24))
+            if with_color and step >= 8:
+                color[leaves, 0] = buf[pos + 4]
+                color[leaves, 1] = buf[pos + 5]
+                color[leaves, 2] = buf[pos + 6]
             leaves += 1
         elif depth == TREE_DEPTH:
             return _TOO_DEEP, r, leaves
@@ -570,16 +587,16 @@ def _read_ot_stream(data: bytes, start: int, declared_size: int, resolution: flo
     _check_stream(declared_size, records, start + step * records, len(data))
     origin = np.empty((leaves, 3), np.int32)
     size = np.empty(leaves, np.int32)
-    record = np.empty(leaves, np.int64)
-    status, at, _ = _fill_ot_leaves(buf, start, step, records, origin, size, record)
+    bits = np.empty(leaves, np.uint32)
+    color = np.empty((leaves if tree_type == "ColorOcTree" else 0, 3), np.uint8)
+    status, at, _ = _fill_ot_leaves(buf, start, step, records, origin, size, bits, color)
     _check_fill(status, at, start + step * at)
-    # Gather each leaf's 4 log-odds bytes (unaligned) and view them as little-endian float32.
-    log_odds = buf[record[:, None] + np.arange(4)].view("<f4").reshape(-1).astype(np.float32)
+    log_odds = bits.view("<f4")  # the file's float32, as written (little-endian, as octomap's)
     nan = np.flatnonzero(np.isnan(log_odds))
     if nan.size:
-        raise BadInput(f"OctoMap leaf at byte {int(record[nan[0]])} has a NaN log-odds",
+        raise BadInput(f"OctoMap leaf {int(nan[0])} (depth-first) has a NaN log-odds",
                        code="bad_octomap")
-    color = buf[record[:, None] + np.arange(4, 7)] if tree_type == "ColorOcTree" else None
+    color = color if tree_type == "ColorOcTree" else None
     return OctoMap(float(resolution), tree_type, origin, size, log_odds, color)
 
 

@@ -139,6 +139,12 @@ def test_negative_heights_and_origin():
                                    [U, U, U, F, F]])
 
 
+@pytest.mark.parametrize("height", [1e300, -1e300, 3276.8, -3276.9])
+def test_heights_beyond_the_tree_give_unknown_maps(height):
+    assert (localization_map(TINY, height).cells == U).all()
+    assert (navigation_map(TINY, height, height + abs(height) * 1e-3 + 1).cells == U).all()
+
+
 def test_threshold_decides_occupancy():
     mixed = OctoMap(0.1, "OcTree", [[0, 0, 0], [1, 0, 0]], [1, 1], [0.0, 1.0])
     np.testing.assert_array_equal(localization_map(mixed, 0.0).cells, [[O, O]])  # >= 0.5
@@ -325,3 +331,15 @@ def test_occupancy_grid_counts():
     grid = OccupancyGrid(np.array([[100, 0], [-1, -1]], np.int8), 0.1, (0.0, 0.0, 0.0))
     assert grid.counts() == {"occupied": 1, "free": 1, "unknown": 2}
     assert (grid.rows, grid.cols) == (2, 2)
+
+
+@pytest.mark.parametrize(("cells", "resolution", "origin", "message"), [
+    (np.zeros(3), 0.1, (0, 0, 0), "2-D"),
+    (np.zeros((2, 2)), 0.0, (0, 0, 0), "resolution"),
+    (np.zeros((2, 2)), 0.1, (0, 0), "origin"),
+    (np.zeros((2, 2)), 0.1, (0, math.nan, 0), "origin"),
+    (np.zeros((2, 2)), 0.1, None, "origin"),
+])
+def test_occupancy_grid_is_validated(cells, resolution, origin, message):
+    with pytest.raises(BadInput, match=message):
+        OccupancyGrid(cells, resolution, origin)
