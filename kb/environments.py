@@ -19,9 +19,9 @@ from rdflib.namespace import PROV, RDF, RDFS
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
-from kb.grid import read_map_server, to_pgm, to_png, to_yaml
-from kb.maps import (content_map_id, double, file_triples, integer, map_header, now_literal,
-                     read_map, store_file, store_files)
+from kb.grid import read_map_server, to_pgm
+from kb.maps import (content_map_id, double, file_triples, map_header, now_literal, read_map,
+                     store_file, store_grid_files)
 from kb.octomap import OctoMap, read_octomap
 from kb.robots import description_format
 from kb.srdl import parse_srdl
@@ -293,25 +293,11 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
     check_size(knowledge_base, yaml_data, "map YAML")
     check_size(knowledge_base, image_data, "map image")
     grid = read_map_server(yaml_data, image_data)
-    pgm = to_pgm(grid)
-    map_id = content_map_id("occupancy", facts["iri"], pgm, repr(grid.resolution), repr(grid.origin))
-    image_name = f"{map_id}.pgm"
-    files = store_files(knowledge_base, [("pgm", pgm, image_name), ("png", to_png(grid), f"{map_id}.png"),
-                                         ("yaml", to_yaml(grid, image_name), f"{map_id}.yaml")])
+    map_id = content_map_id("occupancy", facts["iri"], to_pgm(grid), repr(grid.resolution), repr(grid.origin))
     iri = URIRef(knowledge_base.iri("maps", map_id))
-    rows, cols = grid.cells.shape
-    graph = map_header(knowledge_base, map_id, "occupancy", facts["iri"]) + [
-        (iri, RE.resolution, double(grid.resolution)),
-        (iri, RE.widthCells, integer(cols)),
-        (iri, RE.heightCells, integer(rows)),
-        (iri, RE.originX, double(grid.origin[0])),
-        (iri, RE.originY, double(grid.origin[1])),
-        (iri, ROBOEARTH.linkToMapFile, Literal(f"/api/maps/{map_id}.yaml")),
-        (iri, ROBOEARTH.linkToImageFile, Literal(f"/api/maps/{map_id}.pgm")),
-        (iri, PROV.generatedAtTime, now_literal()),
-    ]
-    for stored in files:
-        graph += file_triples(iri, stored)
+    graph = (map_header(knowledge_base, map_id, "occupancy", facts["iri"])
+             + [(iri, PROV.generatedAtTime, now_literal())]
+             + store_grid_files(knowledge_base, map_id, grid))
     knowledge_base.store.replace_graph(str(iri), graph)
     return read_map(knowledge_base, map_id).to_json(knowledge_base)
 

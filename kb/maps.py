@@ -23,6 +23,7 @@ from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 import kb
 from kb.errors import NotFound
+from kb.grid import OccupancyGrid, to_pgm, to_png, to_yaml
 from kb.knowledge import KnowledgeBase
 from kb.store import Triple
 from kb.vocab import RE, ROBOEARTH
@@ -110,6 +111,29 @@ def store_files(knowledge_base: KnowledgeBase, files: list[tuple[str, bytes, str
     digests = knowledge_base.blobs.put_many([data for _, data, _ in files])
     return [StoredFile(role, digest, len(data), MEDIA_TYPES[role], name)
             for (role, data, name), digest in zip(files, digests)]
+
+
+def store_grid_files(knowledge_base: KnowledgeBase, map_id: str, grid: OccupancyGrid) -> list[Triple]:
+    """Write a 2D map's PGM, PNG and YAML as blobs and return the triples that describe
+    the grid (resolution, size, origin) and link its files, for the map's graph."""
+    image_name = f"{map_id}.pgm"
+    files = store_files(knowledge_base, [("pgm", to_pgm(grid), image_name),
+                                         ("png", to_png(grid), f"{map_id}.png"),
+                                         ("yaml", to_yaml(grid, image_name), f"{map_id}.yaml")])
+    iri = URIRef(knowledge_base.iri("maps", map_id))
+    rows, cols = grid.cells.shape
+    triples: list[Triple] = [
+        (iri, RE.resolution, double(grid.resolution)),
+        (iri, RE.widthCells, integer(cols)),
+        (iri, RE.heightCells, integer(rows)),
+        (iri, RE.originX, double(grid.origin[0])),
+        (iri, RE.originY, double(grid.origin[1])),
+        (iri, ROBOEARTH.linkToMapFile, Literal(f"/api/maps/{map_id}.yaml")),
+        (iri, ROBOEARTH.linkToImageFile, Literal(f"/api/maps/{map_id}.pgm")),
+    ]
+    for stored in files:
+        triples += file_triples(iri, stored)
+    return triples
 
 
 def file_triples(map_iri: URIRef, stored: StoredFile) -> list[Triple]:

@@ -25,16 +25,16 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
 
 from kb.environments import environment_facts
-from kb.errors import BadInput, Conflict, NotFound
-from kb.grid import band_layers, layer_index, project_layers, to_pgm, to_png, to_yaml
+from kb.errors import BadInput, Conflict
+from kb.grid import band_layers, layer_index, project_layers
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
-from kb.maps import (MapRecord, double, file_triples, generated_map_id, integer, map_header,
-                     now_literal, read_map, software_agent, store_files)
+from kb.maps import (MapRecord, double, generated_map_id, integer, map_header, now_literal, read_map,
+                     software_agent, store_grid_files)
 from kb.octomap import OctoMap, read_octomap
 from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists, robot_info,
                        stored_robot_info)
-from kb.vocab import RE, ROBOEARTH
+from kb.vocab import RE
 
 #: Kinds of map the service makes itself, in the order an answer lists them.
 GENERATED_KINDS = ("localization", "navigation")
@@ -268,17 +268,13 @@ class MapService:
         octomap = self._octomap(octomap_record)
         threshold = self.kb.settings.occupancy_threshold
         grid = project_layers(octomap, planned.first_layer, planned.last_layer, threshold)
-        image_name = f"{planned.map_id}.pgm"
-        # Blobs first, then the graph in one transaction: a crash in between leaves an
-        # unreferenced file, never a map that points at nothing.
-        files = store_files(self.kb, [("pgm", to_pgm(grid), image_name),
-                                      ("png", to_png(grid), f"{planned.map_id}.png"),
-                                      ("yaml", to_yaml(grid, image_name), f"{planned.map_id}.yaml")])
         iri = URIRef(self.kb.iri("maps", planned.map_id))
         resolution = octomap.resolution
         activity = URIRef(f"{iri}#generation")
         agent, agent_triples = software_agent(self.kb)
-        rows, cols = grid.cells.shape
+        # Blobs first, then the graph in one transaction: a crash in between leaves an
+        # unreferenced file, never a map that points at nothing.
+        files = store_grid_files(self.kb, planned.map_id, grid)
         triples = map_header(self.kb, planned.map_id, planned.kind, facts["iri"]) + [
             (iri, PROV.wasDerivedFrom, URIRef(octomap_record.iri)),
             (iri, PROV.wasDerivedFrom, URIRef(robot_iri)),
@@ -287,15 +283,8 @@ class MapService:
             (iri, RE.maxLayer, integer(planned.last_layer)),
             (iri, RE.minHeight, double(planned.first_layer * resolution)),
             (iri, RE.maxHeight, double((planned.last_layer + 1) * resolution)),
-            (iri, RE.resolution, double(grid.resolution)),
             (iri, RE.occupancyThreshold, double(threshold)),
             (iri, RE.floorHeight, double(facts["floor_height"])),
-            (iri, RE.widthCells, integer(cols)),
-            (iri, RE.heightCells, integer(rows)),
-            (iri, RE.originX, double(grid.origin[0])),
-            (iri, RE.originY, double(grid.origin[1])),
-            (iri, ROBOEARTH.linkToMapFile, Literal(f"/api/maps/{planned.map_id}.yaml")),
-            (iri, ROBOEARTH.linkToImageFile, Literal(f"/api/maps/{planned.map_id}.pgm")),
             (iri, PROV.generatedAtTime, now_literal()),
             (iri, PROV.wasGeneratedBy, activity),
             (activity, RDF.type, PROV.Activity),
@@ -304,11 +293,9 @@ class MapService:
             (activity, PROV.used, URIRef(robot_iri)),
             (activity, PROV.wasAssociatedWith, agent),
             (activity, PROV.endedAtTime, now_literal()),
-        ] + agent_triples
+        ] + agent_triples + files
         if planned.kind == "navigation":
             triples.append((iri, RE.groundClearance, double(self.kb.settings.ground_clearance)))
-        for stored in files:
-            triples += file_triples(iri, stored)
         self.kb.store.replace_graph(str(iri), triples)
 
     def _octomap(self, record: MapRecord) -> OctoMap:
