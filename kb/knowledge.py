@@ -15,13 +15,17 @@ from kb.queries import NamedQuery, load_named_queries
 from kb.query_workers import QueryJob, QueryWorkerPool
 from kb.results import Answer, negotiate
 from kb.settings import Settings
-from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, looks_like_update
+from kb.store import (Binding, GraphStore, OxigraphStore, QueryResult, decode_answer,
+                      looks_like_update)
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
 RESOURCE_KINDS = ("environments", "robots", "maps")
 
 __all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
+
+#: The formats :func:`kb.store.decode_answer` reads back, one per kind of answer.
+_DECODABLE = "application/sparql-results+json, application/n-triples"
 
 
 class KnowledgeBase:
@@ -101,16 +105,13 @@ class KnowledgeBase:
 
     def public_query(self, text: str, *, default_graphs: Sequence[str] | None = None,
                      named_graphs: Sequence[str] | None = None) -> QueryResult:
-        """Run a caller's query read-only, within the row and time limits of the settings.
-
-        With no dataset given, the default graph is the union of all graphs.
+        """:meth:`public_answer` read back into rows, a boolean or triples of rdflib terms:
+        for callers inside the service (the query page, a map request's
+        ``environment_query``), under the same limits and in the same killable workers.
         """
-        if not isinstance(text, str) or not text.strip():
-            raise BadInput("the query is empty", code="empty_query")
-        return self.store.query_limited(
-            text, row_limit=self.settings.query_row_limit,
-            time_limit=self.settings.query_time_limit,
-            default_graphs=default_graphs, named_graphs=named_graphs)
+        answer = self.public_answer(text, accept=_DECODABLE, default_graphs=default_graphs,
+                                    named_graphs=named_graphs)
+        return decode_answer(answer)
 
     def public_answer(self, text: str, *, accept: str | None = None, format_hints: Iterable[str] = (),
                       default_graphs: Sequence[str] | None = None,

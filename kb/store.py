@@ -275,30 +275,7 @@ class OxigraphStore:
               default_graphs: Sequence[str] | None = None,
               named_graphs: Sequence[str] | None = None) -> QueryResult:
         result = self._execute(text, bindings, union_default_graph, default_graphs, named_graphs)
-        return _collect(result, limit=None, deadline=None)
-
-    def query_limited(self, text: str, *, row_limit: int, time_limit: float,
-                      union_default_graph: bool = True,
-                      default_graphs: Sequence[str] | None = None,
-                      named_graphs: Sequence[str] | None = None) -> QueryResult:
-        """Run a public, read-only query: no update, at most ``row_limit`` rows.
-
-        Raises
-        ------
-        BadInput
-            ``text`` is an update (``code="update_refused"``), does not parse
-            (``code="sparql_syntax"``, with the parser's message), or its answer
-            has more than ``row_limit`` rows or triples (``code="too_many_rows"``).
-        QueryTimeout
-            The answer was not complete after ``time_limit`` seconds. The check runs
-            between rows; a worker that can be ended is the endpoint's job.
-        """
-        if looks_like_update(text):
-            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
-                           code="update_refused")
-        deadline = time.monotonic() + time_limit
-        result = self._execute(text, None, union_default_graph, default_graphs, named_graphs)
-        return _collect(result, limit=row_limit, deadline=deadline)
+        return _collect(result)
 
     def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
                default_graphs: Sequence[str] | None = None,
@@ -444,31 +421,29 @@ class _LineLimitedBuffer:
         return b"".join(self._chunks)
 
 
-def _collect(result, *, limit: int | None, deadline: float | None) -> QueryResult:
+def _collect(result) -> QueryResult:
     if isinstance(result, ox.QueryBoolean):
         return bool(result)
     if isinstance(result, ox.QuerySolutions):
         variables = [variable.value for variable in result.variables]
         rows = Rows(variables)
         for solution in result:
-            _check(len(rows.rows), limit, deadline)
             rows.rows.append({name: _term_from_ox(solution[name])
                               for name in variables if solution[name] is not None})
         return rows
-    triples: list[Triple] = []
-    for triple in result:
-        _check(len(triples), limit, deadline)
-        triples.append((_term_from_ox(triple.subject), _term_from_ox(triple.predicate),
-                        _term_from_ox(triple.object)))
-    return triples
+    return [(_term_from_ox(triple.subject), _term_from_ox(triple.predicate), _term_from_ox(triple.object))
+            for triple in result]
 
 
-def _check(count: int, limit: int | None, deadline: float | None) -> None:
-    if limit is not None and count >= limit:
-        raise BadInput(f"the answer has more than {limit} rows; add a LIMIT to the query",
-                       code="too_many_rows")
-    if deadline is not None and time.monotonic() > deadline:
-        raise QueryTimeout("the query ran past the time limit and was stopped")
+def decode_answer(answer: Answer) -> QueryResult:
+    """A serialised answer in SPARQL JSON (SELECT, ASK) or N-Triples (CONSTRUCT, DESCRIBE)
+    read back into rows, a boolean or triples of rdflib terms."""
+    if answer.media_type.startswith("application/sparql-results+json"):
+        return _collect(ox.parse_query_results(answer.body, format=ox.QueryResultsFormat.JSON))
+    if answer.media_type.startswith("application/n-triples"):
+        return [(_term_from_ox(t.subject), _term_from_ox(t.predicate), _term_from_ox(t.object))
+                for t in ox.parse(answer.body, format=ox.RdfFormat.N_TRIPLES)]
+    raise ValueError(f"cannot decode an answer of type {answer.media_type}")
 
 
 # -- term conversion (the only place that knows both term families) ---------------------

@@ -194,3 +194,26 @@ def test_named_queries_list_an_environments_maps_with_their_robots_and_a_maps_pr
     assert sources == {stocked.iri("maps", maps["octomap"]["id"]), stocked.iri("robots", "rover")}
     assert any(p == PROV.wasAssociatedWith for s, p, o in provenance)
     assert any(p == PROV.generatedAtTime for s, p, o in provenance)
+
+
+def test_a_runaway_environment_query_is_stopped_like_any_public_query(tmp_path):
+    import time
+
+    from kb.errors import QueryTimeout
+    from kb.knowledge import KnowledgeBase
+    from kb.settings import Settings
+
+    hundred = " ".join(str(n) for n in range(100))
+    # Counting a cross product of five 100-value tables: 10^10 rows, no memory, no data.
+    endless = ("SELECT ?environment WHERE { { SELECT (COUNT(*) AS ?c) WHERE { "
+               + " ".join(f"VALUES ?{v} {{ {hundred} }}" for v in "vwxyz")
+               + " } } BIND(<http://localhost:5000/kb/environments/none> AS ?environment) }")
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path / "data"), "query_time_limit": 1.0},
+                                                 environ={}))
+    try:
+        started = time.monotonic()
+        with pytest.raises(QueryTimeout):
+            ask(knowledge_base, environment_query=endless, robot="rover")
+        assert time.monotonic() - started < 3.0
+    finally:
+        knowledge_base.close()

@@ -7,6 +7,8 @@ from rdflib import BNode, Literal, URIRef
 from rdflib.namespace import RDFS, XSD
 
 from kb.errors import BadInput
+from kb.knowledge import KnowledgeBase
+from kb.settings import Settings
 from kb.store import OxigraphStore, Rows, looks_like_update
 
 G = "http://example.org/graphs/one"
@@ -106,6 +108,15 @@ def test_a_hostile_iri_is_refused_not_pasted():
     assert caught.value.code == "bad_iri"
 
 
+@pytest.fixture(params=["in memory", "on disk"])
+def public(request, tmp_path):
+    """A knowledge base whose public queries run in-thread (in memory) or in workers (on disk)."""
+    settings = Settings.load({"data": str(tmp_path / "data"), "query_row_limit": 20}, environ={})
+    knowledge_base = KnowledgeBase(settings, in_memory=request.param == "in memory")
+    yield knowledge_base
+    knowledge_base.close()
+
+
 @pytest.mark.parametrize("text", [
     "INSERT DATA { GRAPH <http://example.org/g> { <http://a> <http://b> <http://c> } }",
     "DROP ALL",
@@ -113,51 +124,49 @@ def test_a_hostile_iri_is_refused_not_pasted():
     "clear all",
     "LOAD <http://example.org/remote.ttl>",
 ])
-def test_the_read_only_entry_point_refuses_updates(text):
-    store = OxigraphStore()
-    store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
+def test_the_read_only_entry_point_refuses_updates(public, text):
+    public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
     assert looks_like_update(text)
     with pytest.raises(BadInput) as caught:
-        store.query_limited(text, row_limit=10, time_limit=5)
+        public.public_query(text)
     assert caught.value.code == "update_refused"
-    assert labels(store) == ["kept"]
+    assert labels(public.store) == ["kept"]
 
 
-def test_an_update_hidden_from_the_keyword_check_still_cannot_write():
-    store = OxigraphStore()
-    store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
+def test_an_update_hidden_from_the_keyword_check_still_cannot_write(public):
+    public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
     text = "SELECT * WHERE { ?s ?p ?o } ; DROP ALL"
     assert not looks_like_update(text)
     with pytest.raises(BadInput) as caught:
-        store.query_limited(text, row_limit=10, time_limit=5)
+        public.public_query(text)
     assert caught.value.code == "sparql_syntax"
-    assert labels(store) == ["kept"]
+    assert labels(public.store) == ["kept"]
 
 
-def test_the_read_only_entry_point_enforces_the_row_limit():
-    store = OxigraphStore()
-    store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
-                            for i in range(20)])
-    rows = store.query_limited("SELECT ?s WHERE { ?s ?p ?o }", row_limit=20, time_limit=5)
+def test_the_read_only_entry_point_enforces_the_row_limit(public):
+    public.store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
+                                   for i in range(20)])
+    rows = public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
     assert isinstance(rows, Rows) and len(rows) == 20
+    public.store.add_to_graph(G, [(S, RDFS.label, Literal("one too many"))])
     with pytest.raises(BadInput) as caught:
-        store.query_limited("SELECT ?s WHERE { ?s ?p ?o }", row_limit=19, time_limit=5)
+        public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
     assert caught.value.code == "too_many_rows"
 
 
-def test_the_default_graph_is_the_union_of_all_graphs():
-    store = OxigraphStore()
-    store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
-    store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
-    rows = store.query_limited("SELECT ?o WHERE { ?s ?p ?o }", row_limit=10, time_limit=5)
+def test_the_default_graph_is_the_union_of_all_graphs(public):
+    public.store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
+    public.store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
+    rows = public.public_query("SELECT ?o WHERE { ?s ?p ?o }")
     assert sorted(str(row["o"]) for row in rows) == ["a", "b"]
-    assert store.query_limited("ASK { ?s ?p 'a' }", row_limit=10, time_limit=5) is True
+    assert public.public_query("ASK { ?s ?p 'a' }") is True
+    triples = public.public_query("CONSTRUCT WHERE { ?s ?p ?o }")
+    assert sorted(str(o) for _, _, o in triples) == ["a", "b"]
 
 
-def test_a_syntax_error_names_the_problem():
-    store = OxigraphStore()
+def test_a_syntax_error_names_the_problem(public):
     with pytest.raises(BadInput) as caught:
-        store.query_limited("SELECT ?s WHERE { ?s ?p }", row_limit=10, time_limit=5)
+        public.public_query("SELECT ?s WHERE { ?s ?p }")
     assert caught.value.code == "sparql_syntax"
     assert "error" in caught.value.message.lower()
 
