@@ -40,6 +40,8 @@ from kb.vocab import RE
 GENERATED_KINDS = ("localization", "navigation")
 #: Kinds of map that come back with every answer for the environment, as they are.
 ATTACHED_KINDS = ("occupancy", "semantic")
+#: How many answers (environment, robot, laser, joint positions) are kept for reuse.
+_ANSWERS_KEPT = 4096
 
 
 @dataclass(frozen=True)
@@ -108,7 +110,8 @@ class MapService:
         self._locks_lock = threading.Lock()
         self._octomaps: OrderedDict[str, OctoMap] = OrderedDict()
         self._octomaps_lock = threading.Lock()
-        self._answers: dict[tuple, tuple[int, dict]] = {}
+        self._answers: OrderedDict[tuple, tuple[int, dict]] = OrderedDict()
+        self._answers_lock = threading.Lock()
 
     # -- the request -------------------------------------------------------------------
 
@@ -148,7 +151,7 @@ class MapService:
         answers = [octomap_record.to_json(self.kb, generated=False)]
         robot_iri = self.kb.iri("robots", robot)
         for planned in plan:
-            record, generated = self._reuse_or_make(planned, facts, octomap_record, robot_iri, info)
+            record, generated = self._reuse_or_make(planned, facts, octomap_record, robot_iri)
             answers.append(record.to_json(self.kb, generated=generated))
         for row in self.kb.run("environment-maps", environment=URIRef(facts["iri"])):
             if str(row["kind"]) in ATTACHED_KINDS:
@@ -160,12 +163,17 @@ class MapService:
         reused = copy.deepcopy(answer)
         for entry in reused["maps"]:
             entry["generated"] = False
-        self._answers[key] = (generation, reused)
+        with self._answers_lock:
+            self._answers[key] = (generation, reused)
+            self._answers.move_to_end(key)
+            while len(self._answers) > _ANSWERS_KEPT:
+                self._answers.popitem(last=False)
         return answer
 
     def _cached(self, key: tuple) -> dict | None:
         """A previous answer, if nothing has been stored since it was given."""
-        cached = self._answers.get(key)
+        with self._answers_lock:
+            cached = self._answers.get(key)
         if cached is not None and cached[0] == self.kb.generation:
             return copy.deepcopy(cached[1])
         return None
@@ -248,7 +256,7 @@ class MapService:
         return sorted(self.kb.uid_of(str(row["map"]), "maps") for row in rows)
 
     def _reuse_or_make(self, planned: _Planned, facts: dict, octomap_record: MapRecord,
-                       robot_iri: str, info: RobotInfo) -> tuple[MapRecord, bool]:
+                       robot_iri: str) -> tuple[MapRecord, bool]:
         with self._lock_for(planned.map_id):
             found = self.find_suitable(octomap_record.iri, planned.kind, planned.first_layer, planned.last_layer)
             if found:
