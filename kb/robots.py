@@ -81,12 +81,14 @@ def inferred_graph(record: str) -> str:
 
 _XML_PROLOGUE = re.compile(rb"<\?.*?\?>|<!--.*?-->|<!DOCTYPE[^\[>]*(?:\[.*?\])?\s*>|\s+", re.DOTALL)
 _FIRST_ELEMENT = re.compile(rb"<([A-Za-z_][\w:.-]*)")
+#: Turtle that starts with a full IRI (``<http://…> a …``): no XML name holds "://" or "urn:".
+_TURTLE_IRI_FIRST = re.compile(rb"<(?:[A-Za-z][A-Za-z0-9+.-]*://|urn:)[^<>\s]*>")
 
 
 def description_format(data: bytes) -> str:
     """``urdf``, ``xml`` (RDF/XML) or ``turtle``, from the content (KnowRob ships ``.owl.in``)."""
     head = data[:1 << 20].lstrip(b"\xef\xbb\xbf").lstrip()
-    if not head.startswith(b"<"):
+    if not head.startswith(b"<") or _TURTLE_IRI_FIRST.match(head):
         return "turtle"
     position = 0
     while True:
@@ -96,8 +98,6 @@ def description_format(data: bytes) -> str:
         position = match.end()
     element = _FIRST_ELEMENT.match(head, position)
     if element is None:
-        if head.startswith(b"<http") or head.startswith(b"<urn:"):
-            return "turtle"
         raise BadInput("the description is neither XML with a root element nor Turtle",
                        code="bad_description")
     name = element.group(1).decode("ascii")

@@ -132,6 +132,8 @@ def test_turtle_srdl_is_recognised_from_content():
     (b'\xef\xbb\xbf<?xml version="1.0"?><!DOCTYPE rdf:RDF [<!ENTITY a "b">]><rdf:RDF/>', "xml"),
     (b"@prefix : <http://x/> .", "turtle"),
     (b"PREFIX : <http://x/>", "turtle"),
+    (b"<http://x/robot> a <http://knowrob.org/kb/knowrob.owl#Robot> .", "turtle"),
+    (b"<urn:x:robot> a <urn:x:Robot> .", "turtle"),
 ])
 def test_format_is_recognised_from_content(data, expected):
     assert description_format(data) == expected
