@@ -6,7 +6,7 @@ the query is :meth:`kb.knowledge.KnowledgeBase.public_answer`'s job.
 
 from __future__ import annotations
 
-from flask import Blueprint, Response, jsonify, request
+from flask import Blueprint, Response, jsonify, redirect, request, url_for
 from werkzeug.datastructures import MultiDict
 
 from kb.errors import BadInput, UnsupportedMediaType
@@ -32,6 +32,9 @@ def endpoint():
     Flask answers other methods with 405 and an ``Allow`` header.
     """
     parameters, text = _read_request()
+    if request.method == "GET" and _browser_asking(parameters):
+        # A person who opened a query URL gets the query page with the answer as a table.
+        return redirect(url_for("ui.query", query=text), code=303)
     answer = current_kb().public_answer(
         text,
         accept=request.headers.get("Accept"),
@@ -44,6 +47,14 @@ def endpoint():
     response = Response(answer.body, status=200, content_type=content_type)
     response.vary.add("Accept")
     return response
+
+
+def _browser_asking(parameters: MultiDict) -> bool:
+    """True when the client names HTML first (a browser) and no format parameter."""
+    if any(parameters.getlist(name) for name in _FORMAT_PARAMETERS):
+        return False
+    listed = [value for value, _ in request.accept_mimetypes]
+    return "text/html" in listed and request.accept_mimetypes.best == "text/html"
 
 
 def _read_request() -> tuple[MultiDict, str]:

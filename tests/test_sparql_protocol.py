@@ -329,7 +329,8 @@ CONSTRUCT_ROBOT = f"CONSTRUCT WHERE {{ <{BASE}robots/pr2> ?p ?o }}"
 ])
 def test_select_results_by_accept(client, accept, expected):
     headers = {"Accept": accept} if accept else {}
-    response = client.get(f"/sparql?query={_q(SELECT_ROBOT)}", headers=headers)
+    # By POST: a browser's GET is sent to the query page instead (tested below).
+    response = client.post("/sparql", data={"query": SELECT_ROBOT}, headers=headers)
     assert response.status_code == 200
     assert response.mimetype == expected
     assert "Accept" in response.headers["Vary"]
@@ -448,3 +449,16 @@ def test_keywords_are_found_in_the_syntax_only(text, service, dataset):
 
     assert calls_a_service(text) is service
     assert states_its_dataset(text) is dataset
+
+
+def test_a_browser_opening_a_query_url_gets_the_query_page(client):
+    browser = "text/html,application/xhtml+xml,application/xml;q=0.9,*/*;q=0.8"
+    response = client.get("/sparql", query_string={"query": "ASK {}"}, headers={"Accept": browser})
+    assert response.status_code == 303
+    assert response.headers["Location"].startswith("/query?query=ASK")
+    page = client.get(response.headers["Location"])
+    assert page.status_code == 200 and b"yes" in page.data
+    # Clients that ask for anything, or name a format, get the answer itself.
+    assert client.get("/sparql", query_string={"query": "ASK {}"}, headers={"Accept": "*/*"}).status_code == 200
+    named = client.get("/sparql", query_string={"query": "ASK {}", "format": "json"}, headers={"Accept": browser})
+    assert named.status_code == 200 and named.mimetype == "application/sparql-results+json"
