@@ -115,16 +115,18 @@ def check_tree(links: dict[str, Link], joints: dict[str, Joint]) -> str:
     BadInput
         No link; a joint naming a missing link; a link with two parent joints; no root
         (a cycle), several roots, or links in a cycle apart from the tree. The first
-        problem :func:`tree_problems` finds is the message; ``details["problem"]`` is its kind.
+        problem :func:`tree_problems` finds is the message; ``details["problem"]`` is its
+        kind, and ``details["problems"]`` lists every problem found (kind, message, links, joints).
     """
     if not links:
         raise BadInput("the robot has no link", code="bad_robot")
     root, problems = tree_problems(links, joints)
     if problems:
         first = problems[0]
+        everything = [{"problem": p.kind, "message": p.message, "links": list(p.links),
+                       "joints": list(p.joints)} for p in problems]
         raise BadInput(first.message, code="bad_robot",
-                       details={"problem": first.kind, "links": list(first.links),
-                                "joints": list(first.joints)})
+                       details={**everything[0], "problems": everything})
     return root
 
 

@@ -168,7 +168,7 @@ def validate_description(data: bytes, filename: str | None = None, *,
         try:
             model = read_urdf(data)
         except BadInput as error:
-            return Report(name, [_urdf_finding(error)])
+            return Report(name, _urdf_findings(error))
         findings = _check(model.srdl, model.warnings, model)
     else:
         stem = "".join(c if c.isalnum() or c in "_.-" else "_" for c in name.split("/")[-1].split(".")[0])
@@ -648,15 +648,20 @@ def _axiom_predicates() -> frozenset:
                      or o in (OWL.TransitiveProperty, OWL.SymmetricProperty))
 
 
-def _urdf_finding(error: BadInput) -> Finding:
-    """A URDF's structural error as a finding (the URDF reader stops at the first)."""
+def _urdf_findings(error: BadInput) -> list[Finding]:
+    """A URDF's structural errors as findings: every tree problem, or the reader's one error."""
     details = error.details if isinstance(error.details, dict) else {}
-    problem = details.get("problem")
-    check = _TREE_CHECKS.get(problem, "reading")
-    individual = (details.get("joints") or details.get("links") or [""])[-1] \
-        if problem in ("missing-link", "two-parents", "self-loop") else (details.get("links") or [""])[0]
-    advice = f": {_TREE_ADVICE[problem]}" if problem in _TREE_ADVICE else ""
-    return Finding("error", check, individual, "", f"the URDF cannot be read as a robot: {error.message}{advice}")
+    findings = []
+    for problem in details.get("problems") or [details]:
+        kind = problem.get("problem")
+        check = _TREE_CHECKS.get(kind, "reading")
+        individual = (problem.get("joints") or problem.get("links") or [""])[-1] \
+            if kind in ("missing-link", "two-parents", "self-loop") else (problem.get("links") or [""])[0]
+        advice = f": {_TREE_ADVICE[kind]}" if kind in _TREE_ADVICE else ""
+        message = problem.get("message", error.message)
+        findings.append(Finding("error", check, individual, "",
+                                f"the URDF cannot be read as a robot: {message}{advice}"))
+    return findings
 
 
 def _number(value) -> float:

@@ -318,8 +318,9 @@ def test_geometry_within_two_centimetres_of_the_root_frame_passes():
 ])
 def test_a_urdfs_structural_error_is_a_finding_not_an_exception(joints, check):
     report = validate_description(urdf(["base", "arm", "hand"], joints, name="broken"), "broken.urdf")
-    (finding,) = report.findings
-    assert (finding.severity, finding.check) == ("error", check)
+    # Every problem is reported (the missing claw also leaves "hand" as a second root).
+    finding = next(f for f in report.findings if f.check == check)
+    assert finding.severity == "error"
     assert finding.individual
 
 
@@ -479,3 +480,20 @@ def test_the_other_shared_srdl_robots(name, errors, warnings):
     assert {f"{f.individual.split('#')[-1]} {f.property.split('#')[-1]}"
             for f in findings(report, severity="error")} == errors
     assert dict(Counter(f.check for f in findings(report, severity="warning"))) == warnings
+
+
+def test_every_structural_problem_of_a_urdf_is_reported_not_just_the_first():
+    from kb.validate import validate_description
+
+    urdf = b"""<robot name="broken">
+  <link name="base"/><link name="a"/><link name="b"/><link name="loose"/>
+  <joint name="j1" type="fixed"><parent link="base"/><child link="a"/></joint>
+  <joint name="j2" type="fixed"><parent link="a"/><child link="ghost"/></joint>
+  <joint name="j3" type="fixed"><parent link="base"/><child link="b"/></joint>
+  <joint name="j4" type="fixed"><parent link="a"/><child link="b"/></joint>
+</robot>"""
+    report = validate_description(urdf, "broken.urdf")
+    checks = sorted(finding.check for finding in report.findings if finding.severity == "error")
+    assert "missing-link" in checks and "single-parent" in checks and "single-root" in checks, checks
+    ghost = next(f for f in report.findings if f.check == "missing-link")
+    assert ghost.individual == "j2" and "ghost" in ghost.message
