@@ -429,9 +429,9 @@ def read_map_server(yaml_bytes: bytes, image_bytes: bytes) -> OccupancyGrid:
     import yaml
 
     try:
-        document = yaml.safe_load(bytes(yaml_bytes).decode("utf-8"))
+        document = yaml.load(bytes(yaml_bytes).decode("utf-8"), Loader=_map_yaml_loader())
     except (UnicodeDecodeError, yaml.YAMLError) as error:
-        raise BadInput(f"map YAML does not parse: {error}", code="bad_map") from None
+        raise BadInput(f"map YAML does not parse: {_shown(error)}", code="bad_map") from None
     if not isinstance(document, dict):
         raise BadInput("map YAML must be a mapping of map_server keys", code="bad_map")
     if not isinstance(document.get("image"), str) or not document["image"]:
@@ -442,7 +442,7 @@ def read_map_server(yaml_bytes: bytes, image_bytes: bytes) -> OccupancyGrid:
                        code="bad_map")
     origin = document.get("origin")
     if not isinstance(origin, list) or len(origin) != 3:
-        raise BadInput(f"map YAML 'origin' must be [x, y, yaw], got {origin!r}", code="bad_map")
+        raise BadInput(f"map YAML 'origin' must be [x, y, yaw], got {_shown(origin)}", code="bad_map")
     origin = tuple(_yaml_number({"origin": value}, "origin") for value in origin)
     occupied_thresh = _yaml_number(document, "occupied_thresh")
     free_thresh = _yaml_number(document, "free_thresh")
@@ -452,10 +452,10 @@ def read_map_server(yaml_bytes: bytes, image_bytes: bytes) -> OccupancyGrid:
                        code="bad_map")
     negate = document.get("negate", 0)
     if negate not in (0, 1) or isinstance(negate, float):
-        raise BadInput(f"map YAML 'negate' must be 0 or 1, got {negate!r}", code="bad_map")
+        raise BadInput(f"map YAML 'negate' must be 0 or 1, got {_shown(negate)}", code="bad_map")
     mode = document.get("mode", "trinary")
     if mode != "trinary":
-        raise BadInput(f"map YAML 'mode' must be trinary, got {mode!r}", code="bad_map")
+        raise BadInput(f"map YAML 'mode' must be trinary, got {_shown(mode)}", code="bad_map")
 
     shade = _read_image(bytes(image_bytes))  # float64 mean of colour channels, 0..255
     occ = shade / 255.0 if negate else (255.0 - shade) / 255.0
@@ -468,8 +468,30 @@ def read_map_server(yaml_bytes: bytes, image_bytes: bytes) -> OccupancyGrid:
 def _yaml_number(document: dict, key: str) -> float:
     value = document.get(key)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise BadInput(f"map YAML '{key}' must be a finite number, got {value!r}", code="bad_map")
+        raise BadInput(f"map YAML '{key}' must be a finite number, got {_shown(value)}", code="bad_map")
     return float(value)
+
+
+def _shown(value: object, limit: int = 80) -> str:
+    """A value of an uploaded document, for an error message: never longer than ``limit``."""
+    text = repr(value) if not isinstance(value, BaseException) else str(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _map_yaml_loader():
+    """PyYAML's safe loader without aliases: a map_server YAML needs none, and an alias
+    bomb (a few hundred bytes naming each other) would expand without bound."""
+    import yaml
+
+    class MapYamlLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.events.AliasEvent):
+                event = self.peek_event()
+                raise yaml.composer.ComposerError(None, None, "aliases (*name) are not allowed in a map YAML",
+                                                  event.start_mark)
+            return super().compose_node(parent, index)
+
+    return MapYamlLoader
 
 
 def _check_pixels(width: int, height: int) -> None:

@@ -114,9 +114,13 @@ def looks_like_update(text: str) -> bool:
     return bool(_UPDATE_KEYWORDS.match(rest))
 
 
-# IRIs, long and short strings, comments: the parts of a query where a keyword is not one.
+# IRIs, long and short strings, escapes in prefixed names (``ex:a\#b``, ``ex:a\'b``) and
+# comments: the parts of a query where a keyword is not one. An escape is consumed before a
+# ``#`` or a quote it escapes could be taken for a comment or a string (which would hide
+# what follows from the check while the parser still reads it).
 _NOT_SYNTAX = re.compile(
     r"<[^<>\"{}|^`\\\s]*>"
+    r"|\\."
     r"|'''(?:[^\\]|\\.)*?'''"
     r'|"""(?:[^\\]|\\.)*?"""'
     r"|'(?:[^'\\\n]|\\.)*'"

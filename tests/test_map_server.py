@@ -205,3 +205,15 @@ def test_png_modes_and_sizes_are_checked():
     Image.new("1", (10000, 10000)).save(out, format="PNG")  # small file, 100 M pixels
     with pytest.raises(BadInput, match="more than"):
         read_map_server(GOOD_YAML, out.getvalue())
+
+
+def test_an_alias_bomb_or_a_huge_value_in_an_uploaded_yaml_is_refused_briefly():
+    bomb = (b"a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n"
+            b"c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nimage: m.pgm\nresolution: 0.05\norigin: [*c, 0, 0]\n")
+    with pytest.raises(BadInput) as caught:
+        read_map_server(bomb, b"P5 1 1 255 \x00")
+    assert "aliases" in caught.value.message and len(caught.value.message) < 300
+    huge = b"image: m.pgm\nresolution: 0.05\norigin: [" + b", ".join([b"1"] * 100_000) + b"]\n"
+    with pytest.raises(BadInput) as caught:
+        read_map_server(huge, b"P5 1 1 255 \x00")
+    assert "origin" in caught.value.message and len(caught.value.message) < 300

@@ -439,6 +439,11 @@ def test_negotiate_picks_per_kind_and_refuses_only_when_nothing_fits():
 @pytest.mark.parametrize("text, service, dataset", [
     ("SELECT * WHERE { SERVICE <http://x/> { ?s ?p ?o } }", True, False),
     ("select * { service silent ?endpoint { } }", True, False),
+    # An escaped '#' or quote in a prefixed name is neither a comment nor a string.
+    (r"PREFIX ex: <http://e/> SELECT * { OPTIONAL { ?s ex:p\# ?o } SERVICE <http://127.0.0.1:1/> { ?a ?b ?c } }",
+     True, False),
+    (r"PREFIX ex: <http://e/> SELECT * { ?s ex:a\' ?o . SERVICE <http://127.0.0.1:1/> { ?a ?b ?c } } # '",
+     True, False),
     ('SELECT * WHERE { ?s <http://x/SERVICE#FROM> "SERVICE FROM" } # SERVICE FROM', False, False),
     ("SELECT * WHERE { ?s ?p '''a\nSERVICE\nb''' }", False, False),
     ("SELECT * FROM <http://g/1> WHERE { ?s ?p ?o }", False, True),
