@@ -67,7 +67,10 @@ def read_rdf_document(knowledge_base: KnowledgeBase, data: bytes, name: str | No
     stem = re.sub(r"[^A-Za-z0-9_.-]", "_", (name or "description").rsplit("/", 1)[-1].split(".")[0])
     triples, _ = parse_srdl(data, kind, base_iri=f"{knowledge_base.settings.base_iri}documents/{stem}",
                             max_bytes=knowledge_base.settings.max_upload_bytes)
-    return triples
+    # What a document says about the service's own resources (an environment's floor
+    # height, a map) is the service's to say: those triples are left out.
+    kept, _ = knowledge_base.without_claims_on_own_iris(triples)
+    return kept
 
 
 def environment_exists(knowledge_base: KnowledgeBase, uid: str) -> bool:
@@ -100,10 +103,6 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     if description is not None:
         check_size(knowledge_base, description, "description")
         described = read_rdf_document(knowledge_base, description, description_name)
-    if environment_exists(knowledge_base, uid):
-        raise Conflict(f"environment {uid!r} exists already; add a new OctoMap with "
-                       f"POST /api/environments/{uid}/octomaps", code="environment_exists")
-
     environment = URIRef(knowledge_base.iri("environments", uid))
     triples: list[Triple] = [
         (environment, RDF.type, RE.Environment),
@@ -120,7 +119,11 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
         revision, revision_triples = _octomap_revision(knowledge_base, environment, octomap, octomap_name, decoded)
         triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
         graphs[str(revision)] = revision_triples
-    knowledge_base.store.replace_graphs(graphs)
+    with knowledge_base.writing:
+        if environment_exists(knowledge_base, uid):
+            raise Conflict(f"environment {uid!r} exists already; add a new OctoMap with "
+                           f"POST /api/environments/{uid}/octomaps", code="environment_exists")
+        knowledge_base.store.replace_graphs(graphs)
     return environment_record(knowledge_base, uid)
 
 
@@ -131,14 +134,14 @@ def add_octomap_revision(knowledge_base: KnowledgeBase, uid: str, octomap: bytes
     Maps made from earlier revisions stay, linked to the revision they came from.
     """
     environment = URIRef(knowledge_base.iri("environments", uid))
-    current = list(knowledge_base.run("graph", graph=environment))
-    if not current:
-        raise NotFound(f"no environment {uid!r}")
+    environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
     decoded = _decode_octomap(knowledge_base, octomap)
     revision, revision_triples = _octomap_revision(knowledge_base, environment, octomap, octomap_name, decoded)
-    triples = [t for t in current if not (t[0] == environment and t[1] == RE.currentOctoMap)]
-    triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
-    knowledge_base.store.replace_graphs({str(environment): _unique(triples), str(revision): revision_triples})
+    with knowledge_base.writing:  # read, edit and write the environment graph as one step
+        current = list(knowledge_base.run("graph", graph=environment))
+        triples = [t for t in current if not (t[0] == environment and t[1] == RE.currentOctoMap)]
+        triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
+        knowledge_base.store.replace_graphs({str(environment): _unique(triples), str(revision): revision_triples})
     return environment_record(knowledge_base, uid)
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterable, Sequence
-from functools import cached_property
 from pathlib import Path
 
 from kb.blobs import BlobStore
@@ -15,7 +14,7 @@ from kb.queries import NamedQuery, load_named_queries
 from kb.query_workers import QueryJob, QueryWorkerPool
 from kb.results import Answer, negotiate
 from kb.settings import Settings
-from kb.store import (Binding, GraphStore, OxigraphStore, QueryResult, decode_answer,
+from kb.store import (Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer,
                       looks_like_update)
 from kb.tokens import TokenRegistry
 
@@ -54,16 +53,34 @@ class KnowledgeBase:
         self.blobs = BlobStore(data / "blobs")
         self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
+        #: Held around every check-then-write of a resource (does it exist? then store it),
+        #: so two uploads of one uid cannot both pass the check. One process writes the
+        #: store (pyoxigraph's on-disk store admits one), so a lock in it is enough.
+        self.writing = threading.RLock()
+        self._service = None
+        self._service_lock = threading.Lock()
         self._query_workers: QueryWorkerPool | None = None
         self._query_workers_lock = threading.Lock()
         self._closed = False
 
-    @cached_property
+    @property
     def service(self):
         """The :class:`kb.service.MapService` answering map requests over this knowledge base."""
-        from kb.service import MapService
+        if self._service is None:
+            with self._service_lock:  # one service, so one set of map locks, for all threads
+                if self._service is None:
+                    from kb.service import MapService
 
-        return MapService(self)
+                    self._service = MapService(self)
+        return self._service
+
+    def without_claims_on_own_iris(self, triples: list[Triple]) -> tuple[list[Triple], int]:
+        """The uploaded ``triples`` that are not about the service's own IRIs, and how many
+        were left out: an upload may not speak for another resource (a robot's record, a
+        map, an environment's floor height)."""
+        ours = self.settings.base_iri
+        kept = [triple for triple in triples if not str(triple[0]).startswith(ours)]
+        return kept, len(triples) - len(kept)
 
     @property
     def generation(self) -> int:

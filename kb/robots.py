@@ -27,7 +27,7 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 from kb import kinematics
-from kb.errors import BadInput, NotFound, PayloadTooLarge
+from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.reasoning import closure
@@ -191,8 +191,11 @@ def robot_info(model: RobotModel, *, laser: str | None = None,
 # -- the knowledge base ---------------------------------------------------------------------
 
 def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filename: str | None = None,
-                   *, laser: str | None = None) -> RobotInfo:
-    """Read, reason over and store a robot description under ``uid`` (replacing one stored before).
+                   *, laser: str | None = None, replace: bool = False) -> RobotInfo:
+    """Read, reason over and store a robot description under ``uid``.
+
+    ``laser`` names the base laser where the description has several candidates;
+    ``replace`` allows replacing a robot stored under ``uid`` before.
 
     Raises
     ------
@@ -200,22 +203,25 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
         The description exceeds the ``max_upload_bytes`` setting.
     BadInput
         Anything :func:`read_robot_description` or :func:`robot_info` refuses; nothing is stored.
+    Conflict
+        A robot is registered under ``uid`` and ``replace`` is false.
     """
     check_uid(uid)
     record = knowledge_base.iri("robots", uid)
     model = read_robot_description(data, filename, max_bytes=knowledge_base.settings.max_upload_bytes)
-    ours = knowledge_base.settings.base_iri
-    # An upload may not speak for the service's own resources (another robot's record, a map).
-    foreign = [t for t in model.srdl if str(t[0]).startswith(ours)]
-    if foreign:
-        model.srdl = [t for t in model.srdl if not str(t[0]).startswith(ours)]
-        model.warnings.append(f"{len(foreign)} triple(s) about the service's own IRIs ({ours}...) "
-                              "were left out of the description")
+    model.srdl, dropped = knowledge_base.without_claims_on_own_iris(model.srdl)
+    if dropped:
+        model.warnings.append(f"{dropped} triple(s) about the service's own IRIs "
+                              f"({knowledge_base.settings.base_iri}...) were left out of the description")
     info = robot_info(model, laser=laser)
     description = model.srdl + _record_triples(record, uid, model)
     inferred = closure(model.srdl) + _derived_triples(record, model, info)
-    # One transaction: a robot is never seen without its inferences, nor with old ones.
-    knowledge_base.store.replace_graphs({record: description, inferred_graph(record): inferred})
+    with knowledge_base.writing:
+        if not replace and robot_exists(knowledge_base, uid):
+            raise Conflict(f"a robot is registered under {uid!r} already; choose another uid",
+                           code="robot_exists")
+        # One transaction: a robot is never seen without its inferences, nor with old ones.
+        knowledge_base.store.replace_graphs({record: description, inferred_graph(record): inferred})
     return info
 
 

@@ -154,9 +154,9 @@ class MapService:
             record, generated = self._reuse_or_make(planned, facts, octomap_record, robot_iri)
             answers.append(record.to_json(self.kb, generated=generated))
         for row in self.kb.run("environment-maps", environment=URIRef(facts["iri"])):
-            if str(row["kind"]) in ATTACHED_KINDS:
-                answers.append(read_map(self.kb, self.kb.uid_of(str(row["map"]), "maps"))
-                               .to_json(self.kb, generated=False))
+            map_id = self.kb.uid_of(str(row["map"]), "maps")
+            if str(row["kind"]) in ATTACHED_KINDS and map_id is not None:
+                answers.append(read_map(self.kb, map_id).to_json(self.kb, generated=False))
         answer = {"environment": environment, "robot": robot,
                   "laser": {"link": info.laser.link, "iri": info.laser.iri, "height": info.laser.height},
                   "maps": answers}
@@ -181,8 +181,7 @@ class MapService:
     def resolve_environment(self, request: MapRequest) -> str:
         """The uid of the one environment the request names or its query matches."""
         if request.environment is not None:
-            environment_facts(self.kb, request.environment)  # NotFound if unknown
-            return request.environment
+            return request.environment  # request() reads its facts: NotFound if unknown
         result = self.kb.public_query(request.environment_query)
         if not hasattr(result, "variables") or "environment" not in result.variables:
             raise BadInput("environment_query must be a SELECT that binds ?environment",
@@ -214,8 +213,13 @@ class MapService:
             if request.robot is not None:
                 raise Conflict(f"robot {uid!r} exists already; name it without srdl, or choose another uid",
                                code="robot_exists")
-            return uid
-        register_robot(self.kb, uid, data, None)
+            return uid  # named by its content's hash: the same description, stored before
+        try:
+            register_robot(self.kb, uid, data, None, laser=request.laser)
+        except Conflict:
+            if request.robot is not None:
+                raise
+            # A concurrent request stored the same description under the same hash uid.
         return uid
 
     def robot_shape(self, robot: str, request: MapRequest) -> RobotInfo:

@@ -126,7 +126,7 @@ def robots():
 def create_robot():
     description, name = _upload("description")
     uid = request.form.get("uid", "")
-    register_robot(current_kb(), uid, description, name)
+    register_robot(current_kb(), uid, description, name, laser=request.form.get("laser") or None)
     response = jsonify(robot_record(current_kb(), uid))
     response.status_code = 201
     response.headers["Location"] = url_for("api.robot", uid=uid)

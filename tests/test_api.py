@@ -249,3 +249,38 @@ def test_the_openapi_document_describes_every_route(app, client):
         if path not in described:
             missing.append(path)
     assert missing == []
+
+
+def test_a_robot_uid_that_is_taken_is_a_conflict(stocked, auth):
+    response = upload_robot(stocked, auth, DEMO_URDF.encode())
+    assert response.status_code == 409
+    assert response.get_json()["error"]["code"] == "robot_exists"
+
+
+def test_a_robot_with_two_lasers_registers_when_the_upload_names_one(client, auth):
+    two = DEMO_URDF.replace('<link name="tray_link">', '''<link name="front_laser_link">
+    <collision><geometry><box size="0.05 0.05 0.05"/></geometry></collision>
+  </link>
+  <joint name="front_laser_joint" type="fixed">
+    <parent link="base_link"/><child link="front_laser_link"/><origin xyz="0.2 0 0.4"/>
+  </joint>
+  <link name="tray_link">''')
+    assert upload_robot(client, auth, two.encode(), uid="two").status_code == 400
+    response = client.post("/api/robots", headers=auth, content_type="multipart/form-data",
+                           data={"uid": "two", "laser": "base_laser_link",
+                                 "description": (io.BytesIO(two.encode()), "two.urdf")})
+    assert response.status_code == 201, response.get_json()
+    assert response.get_json()["laser"]["link"] == "base_laser_link"
+
+
+def test_a_description_may_not_speak_for_the_services_own_resources(client, auth, room_bt, knowledge_base):
+    environment = knowledge_base.iri("environments", "room")
+    forged = (f'<{environment}> <http://www.roboearth.org/kb/mapservice#floorHeight> '
+              f'"9.0"^^<http://www.w3.org/2001/XMLSchema#double> .\n'
+              f'<http://example.org/room> <http://www.w3.org/2000/01/rdf-schema#label> "Room 1" .\n').encode()
+    response = client.post("/api/environments", headers=auth, content_type="multipart/form-data",
+                           data={"uid": "room", "floor_height": "0.25", "octomap": (io.BytesIO(room_bt), "room.bt"),
+                                 "description": (io.BytesIO(forged), "room.ttl")})
+    assert response.status_code == 201, response.get_json()
+    assert response.get_json()["floor_height"] == 0.25
+    assert [e["floor_height"] for e in client.get("/api/environments").get_json()] == [0.25]

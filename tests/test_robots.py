@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from rdflib import URIRef
 
-from kb.errors import BadInput, NotFound, PayloadTooLarge
+from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.kinematics import link_pose
 from kb.robots import (derive_robot_facts, inferred_graph, kinematic_chain, load_robot_model,
                        read_robot_description, register_robot, robot_info, stored_robot_info)
@@ -216,9 +216,11 @@ def test_bad_uid_stores_nothing(knowledge_base):
     assert _graphs(knowledge_base) == []
 
 
-def test_reregistering_replaces(knowledge_base):
+def test_reregistering_replaces_only_when_asked(knowledge_base):
     register_robot(knowledge_base, "r", MOBILE)
-    register_robot(knowledge_base, "r", srdl())
+    with pytest.raises(Conflict):
+        register_robot(knowledge_base, "r", srdl())
+    register_robot(knowledge_base, "r", srdl(), replace=True)
     rows = knowledge_base.run("robots")
     assert [round(float(r["laserHeight"]), 3) for r in rows] == [0.3]
     assert load_robot_model(knowledge_base, "r").links.keys() == {"base_footprint", "base_link", "base_laser_link"}

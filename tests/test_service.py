@@ -217,3 +217,22 @@ def test_a_runaway_environment_query_is_stopped_like_any_public_query(tmp_path):
         assert time.monotonic() - started < 3.0
     finally:
         knowledge_base.close()
+
+
+def test_two_concurrent_registrations_of_one_uid_store_one_and_refuse_the_other(knowledge_base, room_bt):
+    outcomes = []
+
+    def register(label):
+        try:
+            register_environment(knowledge_base, "twice", octomap=room_bt, label=label)
+            outcomes.append("stored")
+        except Conflict:
+            outcomes.append("conflict")
+
+    threads = [threading.Thread(target=register, args=(f"copy {n}",)) for n in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(outcomes) == ["conflict"] * 3 + ["stored"]
+    assert len(knowledge_base.run("environments")) == 1
