@@ -60,6 +60,7 @@ class BlobStore:
                 stream.flush()
                 os.fsync(stream.fileno())
             os.replace(temporary, path)
+            _fsync_directory(path.parent)  # so the rename, too, survives a power loss
         except BaseException:
             Path(temporary).unlink(missing_ok=True)
             raise
@@ -92,3 +93,11 @@ class BlobStore:
         if not _SHA256.match(digest):
             raise NotFound(f"not a sha256 name: {digest!r}")
         return self.root / digest[:2] / digest
+
+
+def _fsync_directory(folder: Path) -> None:
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)

@@ -371,7 +371,8 @@ def robot_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
                       "type": joint.type if joint else "",
                       "parent": joint.parent if joint else "", "child": joint.child if joint else "",
                       "transform": joint.origin.tolist() if joint is not None and joint.origin is not None else None})
-    maps = [read_map(knowledge_base, knowledge_base.uid_of(str(row["map"]), "maps")).to_json(knowledge_base)
-            for row in knowledge_base.run("robot-maps", robot=URIRef(knowledge_base.iri("robots", uid)))]
+    served = (knowledge_base.uid_of(str(row["map"]), "maps")
+              for row in knowledge_base.run("robot-maps", robot=URIRef(knowledge_base.iri("robots", uid))))
+    maps = [read_map(knowledge_base, map_id).to_json(knowledge_base) for map_id in served if map_id is not None]
     return {"uid": uid, "iri": knowledge_base.iri("robots", uid), "label": str(listed.rows[0].get("label", uid)),
             **info.to_json(), "chain": chain, "warnings": list(model.warnings), "maps": maps}

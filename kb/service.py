@@ -36,12 +36,12 @@ from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists
                        stored_robot_info)
 from kb.vocab import RE
 
-#: Kinds of map the service makes itself, in the order an answer lists them.
-GENERATED_KINDS = ("localization", "navigation")
 #: Kinds of map that come back with every answer for the environment, as they are.
 ATTACHED_KINDS = ("occupancy", "semantic")
 #: How many answers (environment, robot, laser, joint positions) are kept for reuse.
 _ANSWERS_KEPT = 4096
+#: How many locks serialise the making of maps (concurrent requests for one map make it once).
+_MAP_LOCKS = 64
 
 
 @dataclass(frozen=True)
@@ -106,8 +106,9 @@ class MapService:
 
     def __init__(self, knowledge_base: KnowledgeBase) -> None:
         self.kb = knowledge_base
-        self._map_locks: dict[str, threading.Lock] = {}
-        self._locks_lock = threading.Lock()
+        # Striped: a map's lock is one of a fixed few, chosen by its id (a hash), so the
+        # locks do not grow with the maps. Only one is held at a time: no deadlock.
+        self._map_locks = [threading.Lock() for _ in range(_MAP_LOCKS)]
         self._octomaps: OrderedDict[str, OctoMap] = OrderedDict()
         self._octomaps_lock = threading.Lock()
         self._answers: OrderedDict[tuple, tuple[int, dict]] = OrderedDict()
@@ -273,8 +274,7 @@ class MapService:
             return read_map(self.kb, planned.map_id), True
 
     def _lock_for(self, map_id: str) -> threading.Lock:
-        with self._locks_lock:
-            return self._map_locks.setdefault(map_id, threading.Lock())
+        return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]
 
     def _make(self, planned: _Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
         octomap = self._octomap(octomap_record)

@@ -19,7 +19,7 @@ import threading
 from datetime import datetime, timezone
 from pathlib import Path
 
-from kb.errors import BadInput, Conflict, Forbidden, NotFound, Unauthorized
+from kb.errors import Conflict, CorruptData, Forbidden, NotFound, Unauthorized
 from kb.identifiers import check_uid
 
 
@@ -93,16 +93,19 @@ class TokenRegistry:
 
     def _read(self) -> dict:
         try:
-            mtime = self.path.stat().st_mtime_ns
+            status = self.path.stat()
         except FileNotFoundError:
             return {}
-        if self._cache is not None and self._cache[0] == mtime:
+        # The file is replaced, never edited in place: a new inode tells a new version even
+        # when two writes fall in one tick of the file system's clock.
+        version = (status.st_ino, status.st_mtime_ns, status.st_size)
+        if self._cache is not None and self._cache[0] == version:
             return copy.deepcopy(self._cache[1])
         try:
             tokens = json.loads(self.path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as error:
-            raise BadInput(f"cannot read {self.path}: {error}", code="bad_token_file") from None
-        self._cache = (mtime, tokens)
+            raise CorruptData(f"cannot read the token file {self.path}: {error}", code="bad_token_file") from None
+        self._cache = (version, tokens)
         return copy.deepcopy(tokens)
 
     def _write(self, tokens: dict) -> None:

@@ -36,11 +36,12 @@ def _turtle(iri: str) -> str:
 @ui.get("/")
 def home():
     knowledge_base = current_kb()
-    environments = list_environments(knowledge_base)
-    maps = [read_map(knowledge_base, knowledge_base.uid_of(str(row["map"]), "maps")).to_json(knowledge_base)
-            for row in knowledge_base.run("maps")]
-    latest = sorted(maps, key=lambda entry: entry["created"] or "", reverse=True)[:10]
-    counts = {"environments": len(environments), "robots": len(list_robots(knowledge_base)), "maps": len(maps)}
+    rows = knowledge_base.run("maps")  # newest first
+    latest = [read_map(knowledge_base, map_id).to_json(knowledge_base)
+              for map_id in (knowledge_base.uid_of(str(row["map"]), "maps") for row in rows.rows[:10])
+              if map_id is not None]
+    counts = {"environments": len(list_environments(knowledge_base)),
+              "robots": len(list_robots(knowledge_base)), "maps": len(rows)}
     return render_template("home.html", counts=counts, latest=latest)
 
 
@@ -196,7 +197,8 @@ def validate():
             error = "choose a file to validate"
         else:
             try:
-                report = validate_description(upload.read(), upload.filename).to_json()
+                report = validate_description(upload.read(), upload.filename,
+                                              max_bytes=current_kb().settings.max_upload_bytes).to_json()
             except RoboEarthError as failure:
                 error = failure.message
     return render_template("validate.html", report=report, error=error)

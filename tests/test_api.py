@@ -284,3 +284,11 @@ def test_a_description_may_not_speak_for_the_services_own_resources(client, auth
     assert response.status_code == 201, response.get_json()
     assert response.get_json()["floor_height"] == 0.25
     assert [e["floor_height"] for e in client.get("/api/environments").get_json()] == [0.25]
+
+
+def test_a_token_revoked_within_one_clock_tick_is_refused_at_once(client, knowledge_base, room_bt):
+    token = knowledge_base.tokens.create("quick")
+    assert knowledge_base.tokens.authenticate(f"Bearer {token}") == "quick"
+    knowledge_base.tokens.revoke("quick")  # the same mtime tick, more often than not
+    response = upload_environment(client, {"Authorization": f"Bearer {token}"}, room_bt)
+    assert response.status_code == 403
