@@ -29,7 +29,7 @@ from rdflib.namespace import PROV  # noqa: E402
 
 from kb.environments import register_environment  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
-from kb.maps import double, integer  # noqa: E402
+from kb.literals import double, integer  # noqa: E402
 from kb.robots import register_robot  # noqa: E402
 from kb.service import MapRequest  # noqa: E402
 from kb.settings import Settings  # noqa: E402

@@ -13,16 +13,17 @@ import math
 import re
 from collections.abc import Iterable
 
-from rdflib import Graph, Literal, URIRef
+from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
 
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.grid import read_map_server, to_pgm
-from kb.maps import (content_map_id, double, file_triples, map_header, now_literal, read_map,
+from kb.literals import double, now_literal
+from kb.maps import (content_map_id, file_triples, map_header, read_map,
                      store_file, store_grid_files)
-from kb.octomap import OctoMap, read_octomap
+from kb.octomap import OT_HEADER, OctoMap, read_octomap
 from kb.robots import description_format
 from kb.srdl import parse_srdl
 from kb.store import Triple
@@ -152,7 +153,7 @@ def _decode_octomap(knowledge_base: KnowledgeBase, data: bytes) -> OctoMap:
 
 def _octomap_revision(knowledge_base: KnowledgeBase, environment: URIRef, data: bytes,
                       name: str | None, octomap: OctoMap) -> tuple[URIRef, list[Triple]]:
-    role = "ot" if data.startswith(b"# Octomap OcTree file") else "bt"
+    role = "ot" if data.startswith(OT_HEADER) else "bt"
     stored = store_file(knowledge_base, role, data, _file_name(name, role))
     map_id = content_map_id("octomap", str(environment), stored.sha256)
     revision = URIRef(knowledge_base.iri("maps", map_id))
@@ -228,8 +229,6 @@ def environment_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
     if facts["octomap"]:
         octomap_id = knowledge_base.uid_of(facts["octomap"], "maps")
         octomap = next((m for m in maps if m["id"] == octomap_id), None)
-        if octomap is not None:
-            octomap = {**octomap, "extent": octomap_extent_of(knowledge_base, octomap_id)}
     return {**facts, "octomap": octomap, "maps": maps}
 
 
@@ -238,14 +237,6 @@ def list_environments(knowledge_base: KnowledgeBase) -> list[dict]:
     return [_facts(row) | {"octomap": knowledge_base.uid_of(str(row["octomap"]), "maps")
                            if "octomap" in row else None}
             for row in knowledge_base.run("environments")]
-
-
-def description_graph(knowledge_base: KnowledgeBase, iri: str) -> Graph:
-    """A resource's named graph as an rdflib graph (for Turtle views)."""
-    graph = Graph()
-    for triple in knowledge_base.run("graph", graph=URIRef(iri)):
-        graph.add(triple)
-    return graph
 
 
 # -- maps attached to an environment as they are -------------------------------------
@@ -303,15 +294,3 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
              + store_grid_files(knowledge_base, map_id, grid))
     knowledge_base.store.replace_graph(str(iri), graph)
     return read_map(knowledge_base, map_id).to_json(knowledge_base)
-
-
-def octomap_extent_of(knowledge_base: KnowledgeBase, map_id: str) -> dict | None:
-    """The stored extent (min and max xyz, metres) of an OctoMap revision, if recorded."""
-    box = {}
-    iri = URIRef(knowledge_base.iri("maps", map_id))
-    for subject, predicate, obj in knowledge_base.run("graph", graph=iri):
-        if str(subject) == f"{iri}#extent" and predicate != RDF.type:
-            box[predicate] = float(obj.toPython())
-    if len(box) < 6:
-        return None
-    return {"min": [box[RE.minX], box[RE.minY], box[RE.minZ]], "max": [box[RE.maxX], box[RE.maxY], box[RE.maxZ]]}

@@ -120,6 +120,20 @@ class KnowledgeBase:
         query.check_bindings(bindings)
         return self.store.query(query.text, bindings)
 
+    def graph_turtle(self, iri: str) -> str:
+        """A resource's named graph as Turtle, with the service's prefixes (every resource
+        is a graph, so every resource page has this view)."""
+        from rdflib import Graph, URIRef
+
+        from kb.vocab import PREFIXES
+
+        graph = Graph()
+        for prefix, namespace in PREFIXES.items():
+            graph.bind(prefix, namespace)
+        for triple in self.run("graph", graph=URIRef(iri)):
+            graph.add(triple)
+        return graph.serialize(format="turtle")
+
     def public_query(self, text: str, *, default_graphs: Sequence[str] | None = None,
                      named_graphs: Sequence[str] | None = None) -> QueryResult:
         """:meth:`public_answer` read back into rows, a boolean or triples of rdflib terms:

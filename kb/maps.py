@@ -15,7 +15,6 @@ import io
 import json
 import zipfile
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from urllib.parse import urlsplit
 
 from rdflib import Literal, URIRef
@@ -24,6 +23,7 @@ from rdflib.namespace import PROV, RDF, RDFS, XSD
 import kb
 from kb.errors import NotFound
 from kb.grid import OccupancyGrid, to_pgm, to_png, to_yaml
+from kb.literals import double, integer
 from kb.knowledge import KnowledgeBase
 from kb.store import Triple
 from kb.vocab import RE, ROBOEARTH
@@ -48,19 +48,6 @@ MEDIA_TYPES = {
 }
 
 SOFTWARE_AGENT_LABEL = f"roboearth {kb.__version__}"
-
-
-def double(value: float) -> Literal:
-    """An ``xsd:double`` literal in the one lexical form the service writes and binds."""
-    return Literal(repr(float(value)), datatype=XSD.double)
-
-
-def integer(value: int) -> Literal:
-    return Literal(str(int(value)), datatype=XSD.integer)
-
-
-def now_literal() -> Literal:
-    return Literal(datetime.now(timezone.utc).isoformat(timespec="milliseconds"), datatype=XSD.dateTime)
 
 
 def generated_map_id(environment: str, octomap_sha256: str, kind: str, first_layer: int,
@@ -149,12 +136,6 @@ def file_triples(map_iri: URIRef, stored: StoredFile) -> list[Triple]:
     ]
 
 
-def download_url(knowledge_base: KnowledgeBase, map_id: str, role: str) -> str:
-    """The absolute URL a map file is served at, on the host of the base IRI."""
-    parts = urlsplit(knowledge_base.settings.base_iri)
-    return f"{parts.scheme}://{parts.netloc}/api/maps/{map_id}.{role}"
-
-
 def map_header(knowledge_base: KnowledgeBase, map_id: str, kind: str, environment: str) -> list[Triple]:
     """The triples every map graph starts with: class, kind, uid, environment."""
     iri = URIRef(knowledge_base.iri("maps", map_id))
@@ -185,6 +166,9 @@ _PARAMETERS = {
     "width": RE.widthCells, "height": RE.heightCells, "origin_x": RE.originX, "origin_y": RE.originY,
     "leaves": RE.leafCount, "tree_type": RE.treeType,
 }
+
+
+_EXTENT = (RE.minX, RE.minY, RE.minZ, RE.maxX, RE.maxY, RE.maxZ)
 
 
 @dataclass
@@ -248,6 +232,11 @@ def read_map(knowledge_base: KnowledgeBase, map_id: str) -> MapRecord:
         role = str(facts[RE.fileRole][0])
         files[role] = StoredFile(role, str(facts[RE.sha256][0]), int(facts[RE.byteSize][0]),
                                  str(facts[RE.mediaType][0]), str(facts[RE.fileName][0]))
+    box = about.get(own[RE.extent][0], {}) if RE.extent in own else {}
+    if all(corner in box for corner in _EXTENT):
+        # An OctoMap's extent: the box around all its leaves, metres.
+        parameters["extent"] = {"min": [float(box[c][0]) for c in _EXTENT[:3]],
+                                "max": [float(box[c][0]) for c in _EXTENT[3:]]}
     created = own.get(PROV.generatedAtTime)
     return MapRecord(
         id=map_id, iri=str(iri), kind=kind, environment=str(own.get(RE.forEnvironment, [""])[0]),

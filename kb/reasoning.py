@@ -21,7 +21,7 @@ from rdflib.namespace import OWL, RDF, RDFS
 from kb.store import Triple, parse_rdf
 
 REASONERS = ("reasonable", "owlrl")
-_SCHEMA_NAMESPACES = (str(OWL), str(RDFS), str(RDF))
+SCHEMA_NAMESPACES = (str(OWL), str(RDFS), str(RDF))
 
 
 @lru_cache(maxsize=1)
@@ -80,10 +80,10 @@ def useful_inferences(inferred: Iterable[Triple], asserted: list[Triple]) -> lis
     """
     known = set(asserted)
     schema_terms = {s for s, p, o in asserted
-                    if p == RDF.type and isinstance(o, URIRef) and str(o).startswith(_SCHEMA_NAMESPACES)
+                    if p == RDF.type and isinstance(o, URIRef) and str(o).startswith(SCHEMA_NAMESPACES)
                     and o not in (OWL.NamedIndividual, OWL.Thing)}
     individuals = {s for s, _, _ in asserted if isinstance(s, (URIRef, BNode))} - schema_terms
     return [(s, p, o) for s, p, o in set(inferred) - known
             if s in individuals and isinstance(o, (URIRef, BNode))
-            and (p == RDF.type and not str(o).startswith(_SCHEMA_NAMESPACES)
-                 or not str(p).startswith(_SCHEMA_NAMESPACES))]
+            and (p == RDF.type and not str(o).startswith(SCHEMA_NAMESPACES)
+                 or not str(p).startswith(SCHEMA_NAMESPACES))]

@@ -17,15 +17,15 @@ bad input stores nothing and a robot is never seen without its inferences.
 
 from __future__ import annotations
 
-import datetime as _dt
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rdflib import Literal, URIRef
-from rdflib.namespace import PROV, RDF, RDFS, XSD
+from rdflib.namespace import PROV, RDF, RDFS
 
+import kb
 from kb import kinematics
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.identifiers import check_uid
@@ -35,6 +35,7 @@ from kb.robot_model import RobotModel
 from kb.settings import Settings
 from kb.srdl import model_from_srdl, parse_srdl
 from kb.urdf import read_urdf
+from kb.literals import double, now_literal
 from kb.vocab import RE
 
 __all__ = ["LaserInfo", "RobotInfo", "RobotModel", "description_format", "read_robot_description",
@@ -233,13 +234,11 @@ def load_robot_model(knowledge_base: KnowledgeBase, uid: str) -> RobotModel:
     NotFound
         No robot is registered under ``uid``.
     """
-    record = knowledge_base.iri("robots", uid)
-    rows = knowledge_base.store.query(
-        "SELECT ?g ?s ?p ?o WHERE { GRAPH ?g { ?s ?p ?o } }", {"g": URIRef(record)})
-    if not len(rows):
+    record = URIRef(knowledge_base.iri("robots", uid))
+    triples = knowledge_base.run("graph", graph=record)
+    if not triples:
         raise NotFound(f"no robot is registered under {uid!r}")
-    return model_from_srdl([(row["s"], row["p"], row["o"]) for row in rows
-                            if row["s"] != URIRef(record)])
+    return model_from_srdl([triple for triple in triples if triple[0] != record])
 
 
 def stored_robot_info(knowledge_base: KnowledgeBase, uid: str) -> RobotInfo:
@@ -294,20 +293,15 @@ def _record_triples(record: str, uid: str, model: RobotModel) -> list:
 
 
 def _derived_triples(record: str, model: RobotModel, info: RobotInfo) -> list:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        software = f"roboearth {version('roboearth')}"
-    except PackageNotFoundError:
-        software = "roboearth"
+    software = f"roboearth {kb.__version__}"
     subject = URIRef(record)
     graph = URIRef(inferred_graph(record))
     box = URIRef(f"{record}#bounding-box")
     activity = URIRef(f"{record}#derivation")
-    now = Literal(_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), datatype=XSD.dateTime)
+    now = now_literal()
     triples = [
         (subject, RE.baseLaser, URIRef(info.laser.iri)),
-        (subject, RE.laserHeight, _double(info.laser.height)),
+        (subject, RE.laserHeight, double(info.laser.height)),
         (subject, RE.rootLink, URIRef(model.links[model.root].iri)),
         (subject, RE.boundingBox, box),
         (subject, RE.derivedBy, activity),
@@ -324,13 +318,10 @@ def _derived_triples(record: str, model: RobotModel, info: RobotInfo) -> list:
                                        f"bounding box at all joints 0, by {software}")),
     ]
     for axis, low, high in zip("XYZ", info.bounding_box_min, info.bounding_box_max):
-        triples.append((box, RE["min" + axis], _double(low)))
-        triples.append((box, RE["max" + axis], _double(high)))
+        triples.append((box, RE["min" + axis], double(low)))
+        triples.append((box, RE["max" + axis], double(high)))
     return triples
 
-
-def _double(value: float) -> Literal:
-    return Literal(repr(float(value)), datatype=XSD.double)
 
 
 # -- reading robots back (one data function for the API and the pages) -----------------

@@ -29,7 +29,8 @@ from kb.errors import BadInput, Conflict
 from kb.grid import band_layers, layer_index, project_layers
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
-from kb.maps import (MapRecord, double, generated_map_id, integer, map_header, now_literal, read_map,
+from kb.literals import double, integer, now_literal
+from kb.maps import (MapRecord, generated_map_id, map_header, read_map,
                      software_agent, store_grid_files)
 from kb.octomap import OctoMap, read_octomap
 from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists, robot_info,

@@ -33,7 +33,7 @@ from rdflib.namespace import OWL, RDF, RDFS, SKOS
 from kb.errors import BadInput
 from kb.robot_model import Joint, Link, RobotModel, Shape, shape_box
 from kb.store import parse_rdf
-from kb.vocab import KNOWROB, RE, SRDL2_COMP
+from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
 OLD_KB = "http://ias.cs.tum.edu/kb/"
 NEW_KB = "http://knowrob.org/kb/"
@@ -48,7 +48,6 @@ JOINT_TYPES_BY_CLASS = {
     SRDL2_COMP.FloatingUrdfJoint: "floating",
     SRDL2_COMP.PlanarUrdfJoint: "planar",
 }
-MATRIX_ENTRIES = tuple(KNOWROB[f"m{row}{col}"] for row in range(4) for col in range(4))
 
 _COMMENT = re.compile(r"<!--.*?-->", re.DOTALL)
 _DOCTYPE = re.compile(r"<!DOCTYPE\s+[\w:.-]+\s*(?:\[(?P<subset>.*?)\]\s*)?>", re.DOTALL)

@@ -26,7 +26,8 @@ from rdflib.namespace import OWL, RDF, RDFS, XSD
 
 from kb.errors import BadInput
 from kb.robot_model import JOINT_TYPES, Joint, Link, RobotModel, Shape, shape_box, transform
-from kb.vocab import KNOWROB, RE, SRDL2_COMP
+from kb.literals import double
+from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
 #: SRDL class of each URDF joint type.
 JOINT_CLASSES = {
@@ -39,8 +40,10 @@ JOINT_CLASSES = {
 }
 #: Gazebo sensor types that are laser scanners (``<gazebo reference=...><sensor type=...>``).
 _LASER_SENSOR_TYPES = {"ray", "gpu_ray", "lidar", "gpu_lidar"}
+# Stricter than kinematics.LASER_NAME on purpose: this one types a link as a laser scanner
+# in the SRDL, where an IR "range" sensor or a laser's mount would be a false statement;
+# that one only picks candidates for the base laser, which the other rules then narrow.
 _LASER_NAME = re.compile(r"laser|lidar|hokuyo|sick|scan", re.IGNORECASE)
-MATRIX_ENTRIES = tuple(KNOWROB[f"m{row}{col}"] for row in range(4) for col in range(4))
 
 
 def read_urdf(data: bytes, *, source: Path | None = None,
@@ -193,17 +196,17 @@ def srdl_triples(model: RobotModel, namespace: str) -> list:
             if shape.kind == "box":
                 add((node, SRDL2_COMP.box_size, Literal(" ".join(_format(v) for v in shape.size))))
             elif shape.kind == "cylinder":
-                add((node, SRDL2_COMP.cylinder_radius, _double(shape.size[0])))
-                add((node, SRDL2_COMP.cylinder_length, _double(shape.size[1])))
+                add((node, SRDL2_COMP.cylinder_radius, double(shape.size[0])))
+                add((node, SRDL2_COMP.cylinder_length, double(shape.size[1])))
             elif shape.kind == "sphere":
-                add((node, KNOWROB.radius, _double(shape.size[0])))
+                add((node, KNOWROB.radius, double(shape.size[0])))
             else:
                 add((node, SRDL2_COMP.mesh_filename, Literal(shape.mesh)))
                 add((node, RE.meshScale, Literal(" ".join(_format(v) for v in shape.size))))
             if shape.box_min is not None:
                 for axis, low, high in zip("XYZ", shape.box_min, shape.box_max):
-                    add((node, RE["min" + axis], _double(low)))
-                    add((node, RE["max" + axis], _double(high)))
+                    add((node, RE["min" + axis], double(low)))
+                    add((node, RE["max" + axis], double(high)))
             shape_matrix = URIRef(f"{shape.iri}_pose")
             add((node, KNOWROB.orientation, shape_matrix))
             _add_matrix(triples, shape_matrix, shape.origin)
@@ -215,15 +218,15 @@ def srdl_triples(model: RobotModel, namespace: str) -> list:
         add((subject, SRDL2_COMP.succeedingLink, URIRef(model.links[joint.child].iri)))
         if joint.axis is not None and joint.type != "fixed":
             for axis, value in zip("XYZ", joint.axis):
-                add((subject, RE["axis" + axis], _double(value)))
+                add((subject, RE["axis" + axis], double(value)))
         if joint.lower is not None:
-            add((subject, RE.lowerLimit, _double(joint.lower)))
+            add((subject, RE.lowerLimit, double(joint.lower)))
         if joint.upper is not None:
-            add((subject, RE.upperLimit, _double(joint.upper)))
+            add((subject, RE.upperLimit, double(joint.upper)))
         if joint.mimic is not None and joint.mimic in model.joints:
             add((subject, RE.mimicJoint, URIRef(model.joints[joint.mimic].iri)))
-            add((subject, RE.mimicMultiplier, _double(joint.mimic_multiplier)))
-            add((subject, RE.mimicOffset, _double(joint.mimic_offset)))
+            add((subject, RE.mimicMultiplier, double(joint.mimic_multiplier)))
+            add((subject, RE.mimicOffset, double(joint.mimic_offset)))
         matrix = matrix_of[joint.name]
         event = URIRef(f"{namespace}Proprioception_{_local(model.name)}_{_local(joint.name)}")
         add((event, RDF.type, KNOWROB.Proprioception))
@@ -363,15 +366,12 @@ def _number(value: str, where: str) -> float:
     return number
 
 
-def _double(value: float) -> Literal:
-    return Literal(repr(float(value)), datatype=XSD.double)
-
 
 def _add_matrix(triples: list, subject: URIRef, matrix: np.ndarray) -> None:
     triples.append((subject, RDF.type, KNOWROB.RotationMatrix3D))
     for predicate, value in zip(MATRIX_ENTRIES, matrix.reshape(-1)):
         # Round away float noise (cos(pi/2) = 6e-17) so files read as their authors wrote them.
-        triples.append((subject, predicate, _double(round(float(value), 12) + 0.0)))
+        triples.append((subject, predicate, double(round(float(value), 12) + 0.0)))
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")

@@ -60,14 +60,14 @@ from rdflib.namespace import OWL, RDF, RDFS
 
 from kb import kinematics
 from kb.errors import BadInput, PayloadTooLarge
-from kb.reasoning import closure, srdl_axioms
+from kb.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
 from kb.robot_model import Joint, Link, RobotModel, tree_problems
 from kb.robots import description_format
 from kb.settings import Settings
-from kb.srdl import MATRIX_ENTRIES, model_from_srdl, parse_srdl
+from kb.srdl import model_from_srdl, parse_srdl
 from kb.store import OxigraphStore, Triple, parse_rdf
 from kb.urdf import parse_urdf_document, read_urdf
-from kb.vocab import KNOWROB, RE, SRDL2_COMP
+from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
 __all__ = ["Finding", "Report", "validate_description", "SEVERITIES", "TOLERANCE", "FLOOR_MARGIN"]
 
@@ -610,7 +610,7 @@ def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str
     # entries (a third of a description) would only slow the reasoner down.
     reasoned = _axiom_predicates()
     relevant = [triple for triple in triples
-                if triple[1] in reasoned or str(triple[1]).startswith(_SCHEMA_NAMESPACES)]
+                if triple[1] in reasoned or str(triple[1]).startswith(SCHEMA_NAMESPACES)]
     inferred = closure(relevant + list(validation_axioms()) + assumed)
     # Only the inferred classes are queried; the rest of the closure need not be stored.
     store.add_to_graph(_INFERRED, [triple for triple in inferred if triple[1] == RDF.type])
@@ -637,7 +637,6 @@ def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str
 
 # -- helpers ---------------------------------------------------------------------------------
 
-_SCHEMA_NAMESPACES = (str(RDF), str(RDFS), "http://www.w3.org/2002/07/owl#")
 
 
 @lru_cache(maxsize=1)

@@ -15,6 +15,9 @@ SRDL2 = Namespace("http://knowrob.org/kb/srdl2.owl#")
 SRDL2_COMP = Namespace("http://knowrob.org/kb/srdl2-comp.owl#")
 SRDL2_CAP = Namespace("http://knowrob.org/kb/srdl2-cap.owl#")
 
+#: The sixteen entries m00 ... m33 of a knowrob:RotationMatrix3D, row by row.
+MATRIX_ENTRIES = tuple(KNOWROB[f"m{row}{col}"] for row in range(4) for col in range(4))
+
 #: Prefixes offered to SPARQL users and used when writing Turtle.
 PREFIXES: dict[str, str] = {
     "re": str(RE),
@@ -31,4 +34,4 @@ PREFIXES: dict[str, str] = {
 }
 
 __all__ = ["RE", "ROBOEARTH", "KNOWROB", "SRDL2", "SRDL2_COMP", "SRDL2_CAP", "PROV", "RDF",
-           "RDFS", "OWL", "XSD", "PREFIXES"]
+           "RDFS", "OWL", "XSD", "PREFIXES", "MATRIX_ENTRIES"]

@@ -12,14 +12,13 @@ import functools
 from flask import Blueprint, Response, jsonify, request, url_for
 
 from kb.blobs import sha256_hex
-from kb.environments import (add_octomap_revision, attach_semantic_map, description_graph,
+from kb.environments import (add_octomap_revision, attach_semantic_map,
                              environment_record, list_environments, register_environment,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
 from kb.maps import map_file, map_zip, read_map
 from kb.robots import list_robots, register_robot, robot_record
 from kb.service import MapRequest
-from kb.vocab import PREFIXES
 from server.app import current_kb
 
 api = Blueprint("api", __name__, url_prefix="/api")
@@ -58,10 +57,7 @@ def _turtle_wanted() -> bool:
 
 
 def _turtle(iri: str) -> Response:
-    graph = description_graph(current_kb(), iri)
-    for prefix, namespace in PREFIXES.items():
-        graph.bind(prefix, namespace)
-    return Response(graph.serialize(format="turtle"), mimetype="text/turtle")
+    return Response(current_kb().graph_turtle(iri), mimetype="text/turtle")
 
 
 # -- environments ------------------------------------------------------------------

@@ -24,7 +24,9 @@ def error_response(status: int, code: str, message: str, details: object = None)
 def register_error_handlers(app: Flask) -> None:
     @app.errorhandler(RoboEarthError)
     def knowledge_base_error(error: RoboEarthError):
-        return error_response(error.status, error.code, error.message, error.details)
+        response = jsonify(error.to_json())
+        response.status_code = error.status
+        return response
 
     @app.errorhandler(HTTPException)
     def http_error(error: HTTPException):

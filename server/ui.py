@@ -6,7 +6,7 @@ from flask import Blueprint, Response, render_template, request, url_for
 from rdflib import URIRef
 from rdflib.namespace import RDFS
 
-from kb.environments import description_graph, environment_record, list_environments
+from kb.environments import environment_record, list_environments
 from kb.errors import BadInput, RoboEarthError
 from kb.grid import difference_png, read_map_server
 from kb.maps import map_file, read_map
@@ -24,13 +24,6 @@ def measure(value):
     if isinstance(value, float):
         return f"{value:.4f}".rstrip("0").rstrip(".") if value == value else "NaN"
     return "" if value is None else value
-
-
-def _turtle(iri: str) -> str:
-    graph = description_graph(current_kb(), iri)
-    for prefix, namespace in PREFIXES.items():
-        graph.bind(prefix, namespace)
-    return graph.serialize(format="turtle")
 
 
 @ui.get("/")
@@ -53,8 +46,8 @@ def environments():
 @ui.get("/environments/<uid>")
 def environment(uid: str):
     record = environment_record(current_kb(), uid)
-    extent = record["octomap"]["extent"] if record["octomap"] else None
-    return render_template("environment.html", record=record, extent=extent, turtle=_turtle(record["iri"]))
+    extent = record["octomap"]["parameters"].get("extent") if record["octomap"] else None
+    return render_template("environment.html", record=record, extent=extent, turtle=current_kb().graph_turtle(record["iri"]))
 
 
 @ui.get("/robots")
