@@ -118,7 +118,12 @@ class MapService:
     # -- the request -------------------------------------------------------------------
 
     def request(self, request: MapRequest) -> dict:
-        """Resolve, reuse or make, and answer ``{"environment", "robot", "maps"}``.
+        """Resolve, reuse or make, and answer ``{"environment", "robot", "laser", "maps"}``.
+
+        ``robot`` is the robot's uid (minted from the description's hash for an attached
+        SRDL without one), ``laser`` the base laser used (link, IRI, height above the floor).
+        An answer is kept and given again, with every map ``generated: false``, until
+        anything is written to the store.
 
         Raises
         ------
@@ -138,7 +143,8 @@ class MapService:
         cached = self._cached(key)
         if cached is not None:
             return cached
-        # Read before answering: a write while this answer is made leaves it uncached.
+        # Read before answering: any write while this answer is made, this request's own
+        # included, leaves it uncached, so the next request answers afresh (and is kept).
         generation = self.kb.generation
 
         facts = environment_facts(self.kb, environment)
