@@ -17,9 +17,9 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
 
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
+from kb.grid import read_map_server, to_pgm
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
-from kb.grid import read_map_server, to_pgm
 from kb.literals import double, now_literal
 from kb.maps import (content_map_id, file_triples, map_header, read_map,
                      store_file, store_grid_files)
@@ -66,7 +66,9 @@ def read_rdf_document(knowledge_base: KnowledgeBase, data: bytes, name: str | No
     if kind == "urdf":
         raise BadInput(f"{name or 'the file'} is a URDF, not an RDF document", code="bad_description")
     stem = re.sub(r"[^A-Za-z0-9_.-]", "_", (name or "description").rsplit("/", 1)[-1].split(".")[0])
-    triples, _ = parse_srdl(data, kind, base_iri=f"{knowledge_base.settings.base_iri}documents/{stem}",
+    # A document without a base of its own gets KnowRob's, as robot descriptions do: never
+    # the service's own, whose IRIs an upload may not speak for.
+    triples, _ = parse_srdl(data, kind, base_iri=f"http://knowrob.org/kb/{stem or 'description'}.owl",
                             max_bytes=knowledge_base.settings.max_upload_bytes)
     # What a document says about the service's own resources (an environment's floor
     # height, a map) is the service's to say: those triples are left out.

@@ -292,3 +292,16 @@ def test_a_token_revoked_within_one_clock_tick_is_refused_at_once(client, knowle
     knowledge_base.tokens.revoke("quick")  # the same mtime tick, more often than not
     response = upload_environment(client, {"Authorization": f"Bearer {token}"}, room_bt)
     assert response.status_code == 403
+
+
+def test_a_description_with_relative_iris_and_no_base_keeps_its_triples(client, auth, knowledge_base):
+    relative = b"""<?xml version="1.0"?>
+<rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#"
+         xmlns:knowrob="http://ias.cs.tum.edu/kb/knowrob.owl#">
+  <knowrob:HospitalRoom rdf:about="#Room1"><knowrob:roomNumber>4711</knowrob:roomNumber></knowrob:HospitalRoom>
+</rdf:RDF>"""
+    response = client.post("/api/environments", headers=auth, content_type="multipart/form-data",
+                           data={"uid": "ward", "description": (io.BytesIO(relative), "ward.owl")})
+    assert response.status_code == 201, response.get_json()
+    rows = knowledge_base.run("room-by-number", roomNumber="4711")
+    assert [knowledge_base.uid_of(str(r["environment"]), "environments") for r in rows] == ["ward"]
