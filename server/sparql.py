@@ -51,10 +51,12 @@ def endpoint():
 
 def _browser_asking(parameters: MultiDict) -> bool:
     """True when the client names HTML first (a browser) and no format parameter."""
+    accept = request.headers.get("Accept", "")
+    if "text/html" not in accept:  # every SPARQL client: answered without parsing anything
+        return False
     if any(parameters.getlist(name) for name in _FORMAT_PARAMETERS):
         return False
-    listed = [value for value, _ in request.accept_mimetypes]
-    return "text/html" in listed and request.accept_mimetypes.best == "text/html"
+    return request.accept_mimetypes.best == "text/html"
 
 
 def _read_request() -> tuple[MultiDict, str]:
