@@ -45,6 +45,7 @@ MEDIA_TYPES = {
     "bt": "application/octet-stream",
     "ot": "application/octet-stream",
     "owl": "application/rdf+xml",
+    "zip": "application/zip",
 }
 
 SOFTWARE_AGENT_LABEL = f"roboearth {kb.__version__}"
@@ -104,9 +105,12 @@ def store_grid_files(knowledge_base: KnowledgeBase, map_id: str, grid: Occupancy
     """Write a 2D map's PGM, PNG and YAML as blobs and return the triples that describe
     the grid (resolution, size, origin) and link its files, for the map's graph."""
     image_name = f"{map_id}.pgm"
-    files = store_files(knowledge_base, [("pgm", to_pgm(grid), image_name),
-                                         ("png", to_png(grid), f"{map_id}.png"),
-                                         ("yaml", to_yaml(grid, image_name), f"{map_id}.yaml")])
+    pgm, yaml_text = to_pgm(grid), to_yaml(grid, image_name)
+    # The ZIP is stored too, like any file: downloads and If-None-Match cost no work.
+    archive = map_server_zip([(f"{map_id}.yaml", yaml_text), (image_name, pgm)])
+    files = store_files(knowledge_base, [("pgm", pgm, image_name), ("png", to_png(grid), f"{map_id}.png"),
+                                         ("yaml", yaml_text, f"{map_id}.yaml"),
+                                         ("zip", archive, f"{map_id}.zip")])
     iri = URIRef(knowledge_base.iri("maps", map_id))
     rows, cols = grid.cells.shape
     triples: list[Triple] = [
@@ -189,8 +193,6 @@ class MapRecord:
         links = {"self": f"/api/maps/{self.id}"}
         for role in self.files:
             links[role] = f"/api/maps/{self.id}.{role}"
-        if "yaml" in self.files:
-            links["zip"] = f"/api/maps/{self.id}.zip"
         body = {
             "id": self.id, "iri": self.iri, "kind": self.kind,
             "environment": knowledge_base.uid_of(self.environment, "environments"),
@@ -261,17 +263,14 @@ def map_file(knowledge_base: KnowledgeBase, record: MapRecord, role: str) -> tup
     return knowledge_base.blobs.get(stored.sha256), stored
 
 
-def map_zip(knowledge_base: KnowledgeBase, record: MapRecord) -> bytes:
+def map_server_zip(members: list[tuple[str, bytes]]) -> bytes:
     """The YAML and its image in one archive, loadable by map_server once unpacked.
 
-    Deterministic (fixed timestamps), so its hash, and so its ETag, never changes.
+    Deterministic (fixed timestamps), so the same map always makes the same bytes.
     """
-    yaml_bytes, yaml_file = map_file(knowledge_base, record, "yaml")
-    image_role = "pgm" if "pgm" in record.files else "png"
-    image_bytes, image_file = map_file(knowledge_base, record, image_role)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name, data in ((yaml_file.file_name, yaml_bytes), (image_file.file_name, image_bytes)):
+        for name, data in members:
             info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16

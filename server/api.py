@@ -11,12 +11,11 @@ import functools
 
 from flask import Blueprint, Response, jsonify, request, url_for
 
-from kb.blobs import sha256_hex
 from kb.environments import (add_octomap_revision, attach_semantic_map,
                              environment_record, list_environments, register_environment,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
-from kb.maps import map_file, map_zip, read_map
+from kb.maps import map_file, read_map
 from kb.robots import list_robots, register_robot, robot_record
 from kb.service import MapRequest
 from server.app import current_kb
@@ -161,20 +160,13 @@ def map_metadata(map_id: str):
 def map_download(map_id: str, role: str):
     knowledge_base = current_kb()
     record = read_map(knowledge_base, map_id)
-    if role == "zip":
-        data = map_zip(knowledge_base, record)
-        tag, media_type, name = sha256_hex(data), "application/zip", f"{map_id}.zip"
-    else:
-        if role in record.files and request.if_none_match.contains(record.files[role].sha256):
-            return _not_modified(record.files[role].sha256)
-        data, stored = map_file(knowledge_base, record, role)
-        tag, media_type, name = stored.sha256, stored.media_type, stored.file_name
-    if request.if_none_match.contains(tag):
-        return _not_modified(tag)
-    response = Response(data, mimetype=media_type)
-    response.set_etag(tag)
+    if role in record.files and request.if_none_match.contains(record.files[role].sha256):
+        return _not_modified(record.files[role].sha256)
+    data, stored = map_file(knowledge_base, record, role)
+    response = Response(data, mimetype=stored.media_type)
+    response.set_etag(stored.sha256)
     response.headers["Cache-Control"] = IMMUTABLE
-    response.headers["Content-Disposition"] = f'attachment; filename="{name}"'
+    response.headers["Content-Disposition"] = f'attachment; filename="{stored.file_name}"'
     return response
 
 
