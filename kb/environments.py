@@ -10,7 +10,6 @@ and the environment graph and its revision's graph are committed in one transact
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterable
 
 from rdflib import Literal, URIRef
@@ -24,7 +23,7 @@ from kb.literals import double, now_literal
 from kb.maps import (content_map_id, file_triples, map_header, read_map,
                      store_file, store_grid_files)
 from kb.octomap import OT_HEADER, OctoMap, read_octomap
-from kb.robots import description_format
+from kb.robots import description_format, document_base_iri
 from kb.srdl import parse_srdl
 from kb.store import Triple
 from kb.vocab import KNOWROB, RE, ROBOEARTH
@@ -65,10 +64,7 @@ def read_rdf_document(knowledge_base: KnowledgeBase, data: bytes, name: str | No
     kind = description_format(data)
     if kind == "urdf":
         raise BadInput(f"{name or 'the file'} is a URDF, not an RDF document", code="bad_description")
-    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", (name or "description").rsplit("/", 1)[-1].split(".")[0])
-    # A document without a base of its own gets KnowRob's, as robot descriptions do: never
-    # the service's own, whose IRIs an upload may not speak for.
-    triples, _ = parse_srdl(data, kind, base_iri=f"http://knowrob.org/kb/{stem or 'description'}.owl",
+    triples, _ = parse_srdl(data, kind, base_iri=document_base_iri(name, "description"),
                             max_bytes=knowledge_base.settings.max_upload_bytes)
     # What a document says about the service's own resources (an environment's floor
     # height, a map) is the service's to say: those triples are left out.

@@ -110,6 +110,32 @@ def description_format(data: bytes) -> str:
                    "nor RDF/XML (<rdf:RDF>)", code="bad_description")
 
 
+def checked_description(data: bytes, max_bytes: int | None) -> bytes:
+    """An uploaded description's bytes, checked at the door.
+
+    Raises
+    ------
+    BadInput
+        ``data`` is not bytes.
+    PayloadTooLarge
+        It is larger than ``max_bytes`` (default: the ``max_upload_bytes`` setting's default).
+    """
+    limit = max_bytes if max_bytes is not None else Settings.load(environ={}).max_upload_bytes
+    if not isinstance(data, (bytes, bytearray)):
+        raise BadInput("the description must be bytes", code="bad_description")
+    if len(data) > limit:
+        raise PayloadTooLarge(f"the description has {len(data)} bytes; the limit is {limit}")
+    return bytes(data)
+
+
+def document_base_iri(filename: str | None, default_stem: str) -> str:
+    """KnowRob's base for a document that has none: ``http://knowrob.org/kb/STEM.owl``,
+    STEM from the file's name (never the service's own base, which uploads may not use)."""
+    name = (filename or "").replace("\\", "/").rsplit("/", 1)[-1]
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", name.split(".")[0])
+    return f"http://knowrob.org/kb/{stem or default_stem}.owl"
+
+
 def read_robot_description(data: bytes, filename: str | None = None, *, base_iri: str | None = None,
                            source: Path | None = None,
                            package_paths: Mapping[str, Path] | None = None,
@@ -138,18 +164,12 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
     BadInput
         It cannot be read, declares unsafe XML entities, or is not one valid robot.
     """
-    limit = max_bytes if max_bytes is not None else Settings.load(environ={}).max_upload_bytes
-    if not isinstance(data, (bytes, bytearray)):
-        raise BadInput("the description must be bytes", code="bad_description")
-    if len(data) > limit:
-        raise PayloadTooLarge(f"the description has {len(data)} bytes; the limit is {limit}")
-    data = bytes(data)
+    data = checked_description(data, max_bytes)
     kind = description_format(data)
     if kind == "urdf":
         return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri)
-    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(filename).name.split(".")[0]) if filename else "robot"
-    triples, warnings = parse_srdl(data, kind, base_iri=base_iri or f"http://knowrob.org/kb/{stem or 'robot'}.owl",
-                                   max_bytes=limit)
+    triples, warnings = parse_srdl(data, kind, base_iri=base_iri or document_base_iri(filename, "robot"),
+                                   max_bytes=len(data))
     return model_from_srdl(triples, warnings=warnings)
 
 

@@ -59,11 +59,10 @@ from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS
 
 from kb import kinematics
-from kb.errors import BadInput, PayloadTooLarge
+from kb.errors import BadInput
 from kb.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
 from kb.robot_model import Joint, Link, RobotModel, tree_problems
-from kb.robots import description_format
-from kb.settings import Settings
+from kb.robots import checked_description, description_format, document_base_iri
 from kb.srdl import model_from_srdl, parse_srdl
 from kb.store import OxigraphStore, Triple, parse_rdf
 from kb.urdf import parse_urdf_document, read_urdf
@@ -155,12 +154,7 @@ def validate_description(data: bytes, filename: str | None = None, *,
     PayloadTooLarge
         ``data`` is larger than ``max_bytes``.
     """
-    limit = max_bytes if max_bytes is not None else Settings.load(environ={}).max_upload_bytes
-    if not isinstance(data, (bytes, bytearray)):
-        raise BadInput("the description must be bytes", code="bad_description")
-    if len(data) > limit:
-        raise PayloadTooLarge(f"the description has {len(data)} bytes; the limit is {limit}")
-    data = bytes(data)
+    data = checked_description(data, max_bytes)
     name = filename or "description"
     kind = description_format(data)
     if kind == "urdf":
@@ -171,9 +165,8 @@ def validate_description(data: bytes, filename: str | None = None, *,
             return Report(name, _urdf_findings(error))
         findings = _check(model.srdl, model.warnings, model)
     else:
-        stem = "".join(c if c.isalnum() or c in "_.-" else "_" for c in name.split("/")[-1].split(".")[0])
-        triples, warnings = parse_srdl(data, kind, base_iri=f"http://knowrob.org/kb/{stem or 'robot'}.owl",
-                                       max_bytes=limit)
+        triples, warnings = parse_srdl(data, kind, base_iri=document_base_iri(filename, "robot"),
+                                       max_bytes=len(data))
         findings = _check(triples, warnings, None)
     order = {severity: index for index, severity in enumerate(SEVERITIES)}
     findings.sort(key=lambda f: (order[f.severity], f.check, f.individual, f.property))
