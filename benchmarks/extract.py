@@ -32,8 +32,8 @@ from pathlib import Path
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY))
 
-from kb.grid import localization_map, navigation_map, to_pgm, to_yaml  # noqa: E402
-from kb.octomap import read_octomap  # noqa: E402
+from kb.mapping.grid import localization_map, navigation_map, to_pgm, to_yaml  # noqa: E402
+from kb.mapping.octomap import read_octomap  # noqa: E402
 
 FILES = ["geb079.bt", "fr_078_tidyup.bt", "fr_campus.bt"]
 HEIGHT, MIN_Z, MAX_Z = 0.30, 0.05, 1.5

@@ -22,10 +22,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from kb.knowledge import KnowledgeBase  # noqa: E402
-from kb.reasoning import closure  # noqa: E402
-from kb.robots import read_robot_description, register_robot  # noqa: E402
+from kb.robot.reasoning import closure  # noqa: E402
+from kb.robot.description import read_robot_description  # noqa: E402
+from kb.service.robots import register_robot  # noqa: E402
 from kb.settings import Settings  # noqa: E402
-from kb.urdf import urdf_to_srdl  # noqa: E402
+from kb.robot.urdf import urdf_to_srdl  # noqa: E402
 
 RUNS = 5
 

@@ -27,11 +27,11 @@ sys.path.insert(0, str(REPOSITORY))
 from rdflib import Literal, URIRef  # noqa: E402
 from rdflib.namespace import PROV  # noqa: E402
 
-from kb.environments import register_environment  # noqa: E402
+from kb.service.environments import register_environment  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.literals import double, integer  # noqa: E402
-from kb.robots import register_robot  # noqa: E402
-from kb.service import MapRequest  # noqa: E402
+from kb.service.robots import register_robot  # noqa: E402
+from kb.service.requests import MapRequest, map_service  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 from kb.vocab import RE  # noqa: E402
 
@@ -52,7 +52,7 @@ def first_request() -> float:
         with tempfile.TemporaryDirectory() as folder:
             knowledge_base = stocked(Path(folder))
             start = time.perf_counter()
-            answer = knowledge_base.service.request(MapRequest(environment="geb079", robot="pr2"))
+            answer = map_service(knowledge_base).request(MapRequest(environment="geb079", robot="pr2"))
             times.append(time.perf_counter() - start)
             assert sum(entry["generated"] for entry in answer["maps"]) == 2
             knowledge_base.close()
@@ -74,7 +74,7 @@ def lookup(count: int) -> float:
                 graphs = {}
         if graphs:
             knowledge_base.store.replace_graphs(graphs)
-        service = knowledge_base.service
+        service = map_service(knowledge_base)
         times = []
         for run in range(RUNS * 20):
             layer = (run * 7919) % count
@@ -98,7 +98,7 @@ def cached_http(seconds: int) -> tuple[float, float]:
         raise SystemExit("wrk is needed for the HTTP figure: apt-get install wrk")
     with tempfile.TemporaryDirectory() as folder:
         knowledge_base = stocked(Path(folder))
-        knowledge_base.service.request(MapRequest(environment="geb079", robot="pr2"))
+        map_service(knowledge_base).request(MapRequest(environment="geb079", robot="pr2"))
         knowledge_base.close()
         port = 5871
         server = subprocess.Popen(

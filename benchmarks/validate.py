@@ -20,9 +20,9 @@ from pathlib import Path
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY))
 
-from kb import validate  # noqa: E402
-from kb.reasoning import closure, srdl_axioms  # noqa: E402
-from kb.srdl import model_from_srdl, parse_srdl  # noqa: E402
+from kb.robot import validate  # noqa: E402
+from kb.robot.reasoning import closure, srdl_axioms  # noqa: E402
+from kb.robot.srdl import model_from_srdl, parse_srdl  # noqa: E402
 from kb.store import OxigraphStore  # noqa: E402
 
 RUNS = 5

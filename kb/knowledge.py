@@ -4,24 +4,27 @@ the named queries. The command line, the API and the web pages all call it."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TypeVar
 
 from kb.blobs import BlobStore
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
-from kb.queries import NamedQuery, load_named_queries
-from kb.query_workers import QueryJob, QueryWorkerPool
-from kb.results import Answer, negotiate
+from kb.sparql.named import NamedQuery, load_named_queries
+from kb.sparql.workers import QueryJob, QueryWorkerPool
+from kb.sparql.results import Answer, negotiate
 from kb.settings import Settings
-from kb.store import (Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer,
-                      looks_like_update)
+from kb.sparql.checks import looks_like_update
+from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
 RESOURCE_KINDS = ("environments", "robots", "maps")
 
 __all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
+
+T = TypeVar("T")
 
 #: The formats :func:`kb.store.decode_answer` reads back, one per kind of answer.
 _DECODABLE = "application/sparql-results+json, application/n-triples"
@@ -57,22 +60,26 @@ class KnowledgeBase:
         #: so two uploads of one uid cannot both pass the check. One process writes the
         #: store (pyoxigraph's on-disk store admits one), so a lock in it is enough.
         self.writing = threading.RLock()
-        self._service = None
-        self._service_lock = threading.Lock()
+        self._components: dict = {}
+        self._components_lock = threading.Lock()
         self._query_workers: QueryWorkerPool | None = None
         self._query_workers_lock = threading.Lock()
         self._closed = False
 
-    @property
-    def service(self):
-        """The :class:`kb.service.MapService` answering map requests over this knowledge base."""
-        if self._service is None:
-            with self._service_lock:  # one service, so one set of map locks, for all threads
-                if self._service is None:
-                    from kb.service import MapService
+    def component(self, factory: Callable[[KnowledgeBase], T]) -> T:
+        """The one ``factory(self)`` of this knowledge base, made on first use (even when
+        threads race), so that, say, every thread shares one map service and its locks.
 
-                    self._service = MapService(self)
-        return self._service
+        The knowledge base never imports what is built over it (:mod:`kb.service`): the
+        factory is the key.
+        """
+        found = self._components.get(factory)
+        if found is None:
+            with self._components_lock:
+                found = self._components.get(factory)
+                if found is None:
+                    found = self._components[factory] = factory(self)
+        return found
 
     def without_claims_on_own_iris(self, triples: list[Triple]) -> tuple[list[Triple], int]:
         """The uploaded ``triples`` that are not about the service's own IRIs, and how many
@@ -150,12 +157,12 @@ class KnowledgeBase:
         """Answer a caller's SPARQL query read-only, serialised as the caller prefers.
 
         ``accept`` is the ``Accept`` header and ``format_hints`` the values of any
-        ``format`` / ``output`` / ``results`` parameters (see :func:`kb.results.negotiate`).
+        ``format`` / ``output`` / ``results`` parameters (see :func:`kb.sparql.results.negotiate`).
         ``default_graphs`` / ``named_graphs`` are the protocol's dataset; with neither,
         the default graph is the union of all graphs (or the query's own ``FROM``).
 
         On the on-disk store the query runs in a worker process that is killed at the
-        time limit (:mod:`kb.query_workers`), so even an aggregate is really stopped. On
+        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped. On
         the in-memory store (tests) or with ``query_workers = 0`` it runs in the calling
         thread, and the time limit is only checked as the answer is written.
 

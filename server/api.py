@@ -11,13 +11,13 @@ import functools
 
 from flask import Blueprint, Response, jsonify, request, url_for
 
-from kb.environments import (add_octomap_revision, attach_semantic_map,
+from kb.service.environments import (add_octomap_revision, attach_semantic_map,
                              environment_record, list_environments, register_environment,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
-from kb.maps import map_file, read_map
-from kb.robots import list_robots, register_robot, robot_record
-from kb.service import MapRequest
+from kb.service.maps import map_file, read_map
+from kb.service.robots import list_robots, register_robot, robot_record
+from kb.service.requests import MapRequest, map_service
 from server.app import current_kb
 
 api = Blueprint("api", __name__, url_prefix="/api")
@@ -147,7 +147,7 @@ def map_request():
     if parsed.srdl is not None:
         # Attaching a description stores it: that is a write.
         current_kb().tokens.authenticate(request.headers.get("Authorization"))
-    return jsonify(current_kb().service.request(parsed))
+    return jsonify(map_service(current_kb()).request(parsed))
 
 
 @api.get("/maps/<map_id>")

@@ -42,7 +42,7 @@ def serve(data_dir: str | None, host: str, port: int, demo: bool) -> None:
     app = create_app(config)
     knowledge_base = app.extensions["roboearth"]
     if demo:
-        from kb.demo import seed_demo
+        from kb.service.demo import seed_demo
 
         for added in seed_demo(knowledge_base):
             click.echo(f"demo: added {added}")
@@ -110,7 +110,7 @@ def urdf2srdl(urdf: str, output: str | None, base_iri: str | None, package_paths
     """Convert a URDF to SRDL (RDF/XML in KnowRob's vocabulary)."""
     from pathlib import Path
 
-    from kb.urdf import urdf_to_srdl
+    from kb.robot.urdf import urdf_to_srdl
 
     packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
     path = Path(urdf)
@@ -147,7 +147,7 @@ def robot_info_command(description: str, laser: str | None, joints: tuple[str, .
     import json
     from pathlib import Path
 
-    from kb.robots import read_robot_description, robot_info
+    from kb.robot.description import read_robot_description, robot_info
 
     path = Path(description)
     packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
@@ -190,8 +190,8 @@ def extract(octomap: str, height: float | None, min_z: float | None, max_z: floa
     """
     from pathlib import Path
 
-    from kb import grid
-    from kb.octomap import read_octomap
+    from kb.mapping import grid
+    from kb.mapping.octomap import read_octomap
     from kb.settings import Settings
 
     if (min_z is None) != (max_z is None):
@@ -239,7 +239,7 @@ def validate_command(files: tuple[str, ...], output_format: str) -> None:
     import json
     from pathlib import Path
 
-    from kb.validate import validate_description
+    from kb.robot.validate import validate_description
 
     results: list[dict] = []
     unreadable = errors = 0

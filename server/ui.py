@@ -6,12 +6,12 @@ from flask import Blueprint, Response, render_template, request, url_for
 from rdflib import URIRef
 from rdflib.namespace import RDFS
 
-from kb.environments import environment_record, list_environments
+from kb.service.environments import environment_record, list_environments
 from kb.errors import BadInput, RoboEarthError
-from kb.grid import difference_png, read_map_server
-from kb.maps import map_file, read_map
-from kb.robots import list_robots, robot_record
-from kb.service import MapRequest
+from kb.mapping.grid import difference_png, read_map_server
+from kb.service.maps import map_file, read_map
+from kb.service.robots import list_robots, robot_record
+from kb.service.requests import MapRequest, map_service
 from kb.vocab import PREFIXES
 from server.app import current_kb
 
@@ -88,7 +88,7 @@ def map_request():
     context = {"environments": environments, "robots": robots_, "chosen": chosen, "answer": None, "error": None}
     if request.method == "POST":
         try:
-            answer = knowledge_base.service.request(MapRequest.from_json({
+            answer = map_service(knowledge_base).request(MapRequest.from_json({
                 "environment": chosen["environment"], "robot": chosen["robot"],
                 "joint_positions": _joint_lines(chosen["joints"])}))
         except RoboEarthError as error:
@@ -183,7 +183,7 @@ def _cell(term) -> dict:
 def validate():
     report, error = None, None
     if request.method == "POST":
-        from kb.validate import validate_description
+        from kb.robot.validate import validate_description
 
         upload = request.files.get("description")
         if upload is None or not upload.filename:

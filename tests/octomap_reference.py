@@ -1,6 +1,6 @@
 """octomap's own view of a file (through pyoctomap), and the map rules written out plainly.
 
-This is the reference :mod:`kb.octomap` and :mod:`kb.grid` are compared with. It shares
+This is the reference :mod:`kb.mapping.octomap` and :mod:`kb.mapping.grid` are compared with. It shares
 no code with them: leaves come from octomap's leaf iterator, and maps are painted leaf
 by leaf with numpy slices, following DESIGN.md's rules as text.
 """

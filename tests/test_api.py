@@ -8,8 +8,8 @@ import zipfile
 import pytest
 import yaml
 
-from kb.demo import DEMO_URDF, hospital_room_voxels
-from kb.octomap import octomap_from_voxels, write_bt
+from kb.service.demo import DEMO_URDF, hospital_room_voxels
+from kb.mapping.octomap import octomap_from_voxels, write_bt
 from tests.conftest import shared_file
 
 

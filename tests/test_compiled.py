@@ -44,7 +44,7 @@ def test_importing_the_numeric_modules_does_not_import_numba():
 
     from tests.conftest import REPOSITORY
 
-    code = "import sys, kb.octomap, kb.grid, server.cli; print('numba' in sys.modules)"
+    code = "import sys, kb.mapping.octomap, kb.mapping.grid, server.cli; print('numba' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=REPOSITORY, check=True)
     assert done.stdout.strip() == "False"

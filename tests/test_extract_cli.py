@@ -12,8 +12,8 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from kb.grid import localization_map, navigation_map, read_map_server
-from kb.octomap import read_octomap
+from kb.mapping.grid import localization_map, navigation_map, read_map_server
+from kb.mapping.octomap import read_octomap
 from server.cli import main
 from tests.conftest import REPOSITORY, shared_file
 

@@ -1,4 +1,4 @@
-"""kb.grid: layer arithmetic, the column rule on hand-made trees and real files, the table."""
+"""kb.mapping.grid: layer arithmetic, the column rule on hand-made trees and real files, the table."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from kb.errors import BadInput
-from kb.grid import (
+from kb.mapping.grid import (
     MAX_GRID_CELLS,
     OccupancyGrid,
     band_layers,
@@ -18,7 +18,7 @@ from kb.grid import (
     navigation_map,
     project_layers,
 )
-from kb.octomap import FREE_LOG_ODDS, OCCUPIED_LOG_ODDS, OctoMap, octomap_from_voxels, read_octomap, write_bt
+from kb.mapping.octomap import FREE_LOG_ODDS, OCCUPIED_LOG_ODDS, OctoMap, octomap_from_voxels, read_octomap, write_bt
 from tests.conftest import shared_file
 from tests.octomap_reference import octomap_leaves, reference_map
 

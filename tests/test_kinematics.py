@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from kb.errors import BadInput
-from kb.kinematics import bounding_box, choose_base_laser, joint_positions, laser_candidates, link_pose
-from kb.robot_model import rpy_matrix
-from kb.urdf import read_urdf
+from kb.robot.kinematics import bounding_box, choose_base_laser, joint_positions, laser_candidates, link_pose
+from kb.robot.model import rpy_matrix
+from kb.robot.urdf import read_urdf
 from tests.robot_fixtures import MOBILE, ROTATED, box, urdf
 
 

@@ -22,7 +22,7 @@ import yaml
 from PIL import Image
 
 from kb.errors import BadInput
-from kb.grid import OccupancyGrid, read_map_server, to_pgm, to_png, to_yaml
+from kb.mapping.grid import OccupancyGrid, read_map_server, to_pgm, to_png, to_yaml
 from tests.conftest import shared_file
 
 MARGIN = 0.01

@@ -1,4 +1,4 @@
-"""kb.octomap: decoding against octomap's own reader, the writer, pruning, hostile files."""
+"""kb.mapping.octomap: decoding against octomap's own reader, the writer, pruning, hostile files."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pyoctomap
 import pytest
 
 from kb.errors import BadInput
-from kb.octomap import (
+from kb.mapping.octomap import (
     CHILDLESS_LOG_ODDS,
     FREE_LOG_ODDS,
     MAX_NODES,

@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kb.errors import BadInput
-from kb.grid import localization_map, navigation_map
-from kb.octomap import read_octomap
+from kb.mapping.grid import localization_map, navigation_map
+from kb.mapping.octomap import read_octomap
 from tests.conftest import shared_file
 
 SEEDS = ["wkentaro_test.bt", "simple_legacy_2010.bt", "velma_map.bt", "velma_map.ot",

@@ -9,9 +9,9 @@ from hypothesis import HealthCheck, settings
 
 schemathesis = pytest.importorskip("schemathesis")
 
-from kb.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
+from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
-from kb.service import MapRequest  # noqa: E402
+from kb.service.requests import MapRequest, map_service  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 from server.app import create_app  # noqa: E402
 
@@ -19,7 +19,7 @@ _folder = tempfile.TemporaryDirectory()
 _knowledge_base = KnowledgeBase(Settings.load({"data": _folder.name, "query_time_limit": 2.0}, environ={}),
                                 in_memory=True)
 seed_demo(_knowledge_base)
-_knowledge_base.service.request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+map_service(_knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
 _TOKEN = _knowledge_base.tokens.create("fuzzer")
 _app = create_app({"KNOWLEDGE_BASE": _knowledge_base, "TESTING": True})
 

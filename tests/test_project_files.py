@@ -9,7 +9,7 @@ import pytest
 import rdflib
 from rdflib.namespace import OWL, RDF, RDFS
 
-from kb.queries import load_named_queries
+from kb.sparql.named import load_named_queries
 from kb.vocab import RE
 
 ONTOLOGIES = sorted(p.name for p in resources.files("ontologies").iterdir() if p.name.endswith(".ttl"))

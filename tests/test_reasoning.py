@@ -6,9 +6,9 @@ import pytest
 from rdflib import BNode, Literal, URIRef
 from rdflib.namespace import OWL, RDF, XSD
 
-from kb.reasoning import closure, useful_inferences
-from kb.robots import read_robot_description
-from kb.urdf import read_urdf
+from kb.robot.reasoning import closure, useful_inferences
+from kb.robot.description import read_robot_description
+from kb.robot.urdf import read_urdf
 from kb.vocab import SRDL2_COMP
 from tests.conftest import shared_file
 from tests.robot_fixtures import MOBILE

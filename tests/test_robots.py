@@ -7,12 +7,13 @@ import pytest
 from rdflib import URIRef
 
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
-from kb.kinematics import link_pose
-from kb.robots import (derive_robot_facts, inferred_graph, kinematic_chain, load_robot_model,
-                       read_robot_description, register_robot, robot_info, stored_robot_info)
+from kb.robot.kinematics import link_pose
+from kb.robot.description import read_robot_description, robot_info
+from kb.service.robots import (derive_robot_facts, inferred_graph, kinematic_chain, load_robot_model,
+                               register_robot, stored_robot_info)
 from kb.settings import Settings
 from kb.knowledge import KnowledgeBase
-from kb.urdf import read_mesh_extent, read_urdf, urdf_to_srdl
+from kb.robot.urdf import read_mesh_extent, read_urdf, urdf_to_srdl
 from tests.conftest import shared_file
 from tests.robot_fixtures import MOBILE, urdf
 from tests.test_srdl import srdl

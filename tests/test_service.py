@@ -6,14 +6,14 @@ import threading
 
 import pytest
 
-from kb.demo import DEMO_URDF, hospital_room_voxels
-from kb.environments import environment_record, register_environment
+from kb.service.demo import DEMO_URDF, hospital_room_voxels
+from kb.service.environments import environment_record, register_environment
 from kb.errors import BadInput, Conflict, NotFound
-from kb.grid import localization_map, navigation_map, to_pgm
-from kb.maps import map_file, read_map
-from kb.octomap import octomap_from_voxels, read_octomap, write_bt
-from kb.robots import register_robot
-from kb.service import MapRequest
+from kb.mapping.grid import localization_map, navigation_map, to_pgm
+from kb.service.maps import map_file, read_map
+from kb.mapping.octomap import octomap_from_voxels, read_octomap, write_bt
+from kb.service.robots import register_robot
+from kb.service.requests import MapRequest, map_service
 from tests.robots_for_tests import mobile_robot_urdf
 
 
@@ -31,7 +31,7 @@ def stocked(knowledge_base, room_bt):
 
 
 def ask(knowledge_base, **fields):
-    return knowledge_base.service.request(MapRequest.from_json(fields))
+    return map_service(knowledge_base).request(MapRequest.from_json(fields))
 
 
 def by_kind(answer):
@@ -69,7 +69,7 @@ def test_the_navigation_map_shows_the_table_top_the_laser_cannot_see(stocked):
     maps = by_kind(ask(stocked, environment="room", robot="rover"))
     localization = read_map(stocked, maps["localization"]["id"])
     navigation = read_map(stocked, maps["navigation"]["id"])
-    from kb.grid import read_map_server
+    from kb.mapping.grid import read_map_server
 
     def grid(record):
         yaml_bytes, _ = map_file(stocked, record, "yaml")
@@ -170,7 +170,7 @@ def test_a_hostile_laser_name_is_an_error_not_a_query(stocked):
 
 
 def test_an_attached_srdl_is_stored_so_the_next_request_can_name_it(stocked):
-    from kb.urdf import urdf_to_srdl
+    from kb.robot.urdf import urdf_to_srdl
 
     srdl, _ = urdf_to_srdl(mobile_robot_urdf("tall", 0.4, 1.8))
     answer = ask(stocked, environment="room", srdl=srdl.decode())

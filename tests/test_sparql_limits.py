@@ -19,11 +19,11 @@ import urllib.request
 import pytest
 from rdflib import Literal, URIRef
 
-from kb.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
+from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.knowledge import KnowledgeBase
-from kb.query_workers import QueryJob, QueryWorkerPool
-from kb.results import negotiate
-from kb.service import MapRequest
+from kb.sparql.workers import QueryJob, QueryWorkerPool
+from kb.sparql.results import negotiate
+from kb.service.requests import MapRequest, map_service
 from kb.settings import Settings
 from tests.live_server import alive, descendants, rss_mib, running_server
 
@@ -55,7 +55,7 @@ def server(tmp_path_factory):
     try:
         _seed_200k(knowledge_base)
         seed_demo(knowledge_base)
-        answer = knowledge_base.service.request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+        answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
     finally:
         knowledge_base.close()
     environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "2"}

@@ -3,7 +3,7 @@
 The cases of ``sparql/sparql11/protocol/manifest.ttl`` (w3c/rdf-tests) are transcribed
 below, request by request, with the status and result format the manifest expects. They
 run twice: on the in-memory store (queries in the request thread) and on the on-disk
-store, where queries go through the worker processes of :mod:`kb.query_workers`.
+store, where queries go through the worker processes of :mod:`kb.sparql.workers`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 from rdflib import RDF, Graph, Literal, URIRef
 
 from kb.knowledge import KnowledgeBase
-from kb.results import negotiate
+from kb.sparql.results import negotiate
 from kb.settings import Settings
 from server.app import create_app
 
@@ -450,7 +450,7 @@ def test_negotiate_picks_per_kind_and_refuses_only_when_nothing_fits():
     ("ASK FROM NAMED <http://g/1> { GRAPH ?g { ?s ?p ?o } }", False, True),
 ])
 def test_keywords_are_found_in_the_syntax_only(text, service, dataset):
-    from kb.store import calls_a_service, states_its_dataset
+    from kb.sparql.checks import calls_a_service, states_its_dataset
 
     assert calls_a_service(text) is service
     assert states_its_dataset(text) is dataset

@@ -7,9 +7,9 @@ import time
 import pytest
 
 from kb.errors import BadInput
-from kb.kinematics import link_pose
-from kb.robots import description_format, read_robot_description, robot_info
-from kb.srdl import make_rdfxml_safe
+from kb.robot.kinematics import link_pose
+from kb.robot.description import description_format, read_robot_description, robot_info
+from kb.robot.srdl import make_rdfxml_safe
 
 MATRIX = "".join(f'<knowrob:m{r}{c} rdf:datatype="&xsd;double">{{m{r}{c}}}</knowrob:m{r}{c}>'
                  for r in range(4) for c in range(4))

@@ -9,7 +9,8 @@ from rdflib.namespace import RDFS, XSD
 from kb.errors import BadInput
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
-from kb.store import OxigraphStore, Rows, looks_like_update
+from kb.sparql.checks import looks_like_update
+from kb.store import OxigraphStore, Rows
 
 G = "http://example.org/graphs/one"
 S = URIRef("http://example.org/thing")

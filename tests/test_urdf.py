@@ -11,9 +11,9 @@ import pytest
 import rdflib
 
 from kb.errors import BadInput
-from kb.kinematics import bounding_box
-from kb.srdl import model_from_srdl
-from kb.urdf import read_mesh_extent, read_urdf, urdf_to_srdl
+from kb.robot.kinematics import bounding_box
+from kb.robot.srdl import model_from_srdl
+from kb.robot.urdf import read_mesh_extent, read_urdf, urdf_to_srdl
 from kb.vocab import KNOWROB, SRDL2_COMP
 from tests.robot_fixtures import MOBILE, ROTATED, urdf
 

@@ -1,4 +1,4 @@
-"""kb.validate: each check on tiny broken robots, then KnowRob's PR2 and every shared URDF."""
+"""kb.robot.validate: each check on tiny broken robots, then KnowRob's PR2 and every shared URDF."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from rdflib import Graph, Literal, Namespace, URIRef
 from rdflib.namespace import RDF, XSD
 
 from kb.errors import BadInput, PayloadTooLarge
-from kb.urdf import read_urdf, urdf_to_srdl
-from kb.validate import Finding, Report, validate_description
+from kb.robot.urdf import read_urdf, urdf_to_srdl
+from kb.robot.validate import Finding, Report, validate_description
 from kb.vocab import KNOWROB, RE, SRDL2_COMP
 from tests.conftest import shared_file
 from tests.robot_fixtures import MOBILE, box, urdf
@@ -483,7 +483,7 @@ def test_the_other_shared_srdl_robots(name, errors, warnings):
 
 
 def test_every_structural_problem_of_a_urdf_is_reported_not_just_the_first():
-    from kb.validate import validate_description
+    from kb.robot.validate import validate_description
 
     urdf = b"""<robot name="broken">
   <link name="base"/><link name="a"/><link name="b"/><link name="loose"/>

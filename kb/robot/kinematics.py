@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kb.errors import BadInput
-from kb.robot_model import MOVABLE_TYPES, RobotModel
+from kb.robot.model import MOVABLE_TYPES, RobotModel
 
 #: Link names that say "laser scanner" (case-insensitive). The short words "range" and
 #: "sick" must start a word, so that "orange_link" or "arrangement" do not count.

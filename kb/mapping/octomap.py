@@ -5,7 +5,7 @@ the tree: compiled kernels walk the file's depth-first node stream (the walk is
 inherently sequential), one pass to count and check it, one to fill the leaf table,
 and only the leaves are kept, as numpy arrays.
 
-Axis convention, used by every function here and in :mod:`kb.grid`: a *voxel index*
+Axis convention, used by every function here and in :mod:`kb.mapping.grid`: a *voxel index*
 ``i`` along x, y or z is octomap's key minus 32768, and spans ``[i * res, (i + 1) * res)``
 metres. A leaf at depth ``d`` (0 = root, 16 = one voxel) is an aligned cube of
 ``2**(16 - d)`` voxels a side; :attr:`OctoMap.origin` holds the voxel index of its

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from kb.environments import environment_exists, register_environment
+from kb.service.environments import environment_exists, register_environment
 from kb.knowledge import KnowledgeBase
-from kb.octomap import octomap_from_voxels, write_bt
+from kb.mapping.octomap import octomap_from_voxels, write_bt
 
 DEMO_ENVIRONMENT = "demo-hospital-room"
 DEMO_ROBOT = "demo-rover"
@@ -95,7 +95,7 @@ DEMO_URDF = """<?xml version="1.0"?>
 
 def seed_demo(knowledge_base: KnowledgeBase) -> list[str]:
     """Register the demo environment and robot unless they are there; say what was added."""
-    from kb.robots import register_robot, robot_exists
+    from kb.service.robots import register_robot, robot_exists
 
     added = []
     if not environment_exists(knowledge_base, DEMO_ENVIRONMENT):

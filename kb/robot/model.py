@@ -1,7 +1,7 @@
 """The robot model every description is read into: links, joints, collision shapes.
 
-URDF (:mod:`kb.urdf`) and SRDL (:mod:`kb.srdl`) both produce a :class:`RobotModel`;
-:mod:`kb.kinematics` computes poses and boxes from it. Conventions, written once:
+URDF (:mod:`kb.robot.urdf`) and SRDL (:mod:`kb.robot.srdl`) both produce a :class:`RobotModel`;
+:mod:`kb.robot.kinematics` computes poses and boxes from it. Conventions, written once:
 
 - lengths in metres, angles in radians;
 - a joint's ``origin`` is the 4x4 homogeneous transform from its parent link's frame to
@@ -18,7 +18,7 @@ import numpy as np
 
 from kb.errors import BadInput
 
-#: URDF joint types; the SRDL classes map onto them (:mod:`kb.srdl`).
+#: URDF joint types; the SRDL classes map onto them (:mod:`kb.robot.srdl`).
 JOINT_TYPES = ("fixed", "revolute", "continuous", "prismatic", "floating", "planar")
 #: Joint types whose position is one number a request may set.
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")

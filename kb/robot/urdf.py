@@ -1,7 +1,7 @@
 """URDF -> robot model -> SRDL.
 
 :func:`read_urdf` reads a URDF document (untrusted: no DTD entity is ever expanded) into
-a :class:`~kb.robot_model.RobotModel`; :func:`srdl_triples` writes a model as SRDL in
+a :class:`~kb.robot.model.RobotModel`; :func:`srdl_triples` writes a model as SRDL in
 KnowRob's vocabulary, in the Proprioception form KnowRob's own files use (one
 ``knowrob:RotationMatrix3D`` per joint, ``relativeTo`` its parent joint's matrix);
 :func:`urdf_to_srdl` does both and serialises RDF/XML.
@@ -25,7 +25,7 @@ from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, XSD
 
 from kb.errors import BadInput
-from kb.robot_model import JOINT_TYPES, Joint, Link, RobotModel, Shape, shape_box, transform
+from kb.robot.model import JOINT_TYPES, Joint, Link, RobotModel, Shape, shape_box, transform
 from kb.literals import double
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 

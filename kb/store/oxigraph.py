@@ -1,13 +1,7 @@
-"""The RDF store: named graphs, named queries with bound values, a read-only entry point.
+""":class:`~kb.store.base.GraphStore` over pyoxigraph, on disk or in memory.
 
-All access to the triple store goes through :class:`GraphStore`, a narrow interface
-(add to a graph, replace a graph, drop a graph, query, update) so that a SPARQL 1.1
-Protocol endpoint could back the same knowledge base later. :class:`OxigraphStore`
-implements it over pyoxigraph; no code outside this module touches pyoxigraph terms.
-
-Terms crossing the interface are rdflib's (:class:`~rdflib.URIRef`,
-:class:`~rdflib.BNode`, :class:`~rdflib.Literal`): plain values that every part of
-``kb/`` already knows, whatever store is behind.
+No code outside this module touches pyoxigraph terms; :func:`parse_rdf` and
+:func:`decode_answer` use its parsers for the rest of ``kb/``.
 """
 
 from __future__ import annotations
@@ -17,128 +11,17 @@ import re
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, Union
 
 import pyoxigraph as ox
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.results import BY_NAME, GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
-
-Term = Union[URIRef, BNode, Literal]
-Triple = tuple[Term, Term, Term]
-Binding = Union[Term, str, int, float, bool]
+from kb.sparql.checks import calls_a_service, looks_like_update, states_its_dataset
+from kb.sparql.results import BY_NAME, GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
+from kb.store.base import Binding, QueryResult, Rows, Term, Triple
 
 _XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
-
-
-@dataclass
-class Rows:
-    """The answer to a SELECT: the projected variables and one dict per solution.
-
-    A variable left unbound in a solution is absent from its dict.
-    """
-
-    variables: list[str]
-    rows: list[dict[str, Term]] = field(default_factory=list)
-
-    def __iter__(self):
-        return iter(self.rows)
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-
-QueryResult = Union[Rows, bool, list[Triple]]
-
-
-class GraphStore(Protocol):
-    """What the knowledge base needs of a triple store. Every write is one transaction."""
-
-    def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
-        """Add triples to the named graph ``graph`` (created if absent)."""
-
-    def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
-        """Make ``graph`` hold exactly ``triples``; readers see the old or the new graph."""
-
-    def replace_graphs(self, graphs: Mapping[str, Iterable[Triple]]) -> None:
-        """Replace several graphs in one transaction: readers see all old or all new."""
-
-    def drop_graph(self, graph: str) -> None:
-        """Remove ``graph`` and its triples; no error if it does not exist."""
-
-    def query(self, text: str, bindings: Mapping[str, Binding] | None = None, *,
-              union_default_graph: bool = True,
-              default_graphs: Sequence[str] | None = None,
-              named_graphs: Sequence[str] | None = None) -> QueryResult:
-        """Run a SPARQL query with ``bindings`` substituted for its variables."""
-
-    def update(self, text: str) -> None:
-        """Run a SPARQL Update as one transaction."""
-
-    def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
-               default_graphs: Sequence[str] | None = None,
-               named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
-        """Run a public read-only query and serialise its answer (see :meth:`OxigraphStore.answer`)."""
-
-    def graph_names(self) -> list[str]:
-        """The IRIs of all named graphs."""
-
-    @property
-    def generation(self) -> int:
-        """A count of the writes made through this object (caches key on it)."""
-
-    def close(self) -> None:
-        """Release the store; it must not be used afterwards."""
-
-
-_UPDATE_KEYWORDS = re.compile(
-    r"^\s*(INSERT|DELETE|LOAD|CLEAR|CREATE|DROP|COPY|MOVE|ADD|WITH)\b", re.IGNORECASE)
-_PROLOGUE = re.compile(r"^\s*(#[^\n]*\n|PREFIX\s+[^\s:]*:\s*<[^>]*>|BASE\s*<[^>]*>)", re.IGNORECASE)
-
-
-def looks_like_update(text: str) -> bool:
-    """True if ``text`` is a SPARQL Update rather than a query.
-
-    Only used to give a clear refusal: the read-only entry point never hands text to
-    an update method, so a text this misses still cannot change anything.
-    """
-    rest = text
-    while True:
-        match = _PROLOGUE.match(rest)
-        if not match:
-            break
-        rest = rest[match.end():]
-    return bool(_UPDATE_KEYWORDS.match(rest))
-
-
-# IRIs, long and short strings, escapes in prefixed names (``ex:a\#b``, ``ex:a\'b``) and
-# comments: the parts of a query where a keyword is not one. An escape is consumed before a
-# ``#`` or a quote it escapes could be taken for a comment or a string (which would hide
-# what follows from the check while the parser still reads it).
-_NOT_SYNTAX = re.compile(
-    r"<[^<>\"{}|^`\\\s]*>"
-    r"|\\."
-    r"|'''(?:[^\\]|\\.)*?'''"
-    r'|"""(?:[^\\]|\\.)*?"""'
-    r"|'(?:[^'\\\n]|\\.)*'"
-    r'|"(?:[^"\\\n]|\\.)*"'
-    r"|#[^\n]*", re.DOTALL)
-_SERVICE = re.compile(r"\bSERVICE\b", re.IGNORECASE)
-_FROM = re.compile(r"\bFROM\b", re.IGNORECASE)
-
-
-def calls_a_service(text: str) -> bool:
-    """True if ``text`` uses ``SERVICE``: Oxigraph would fetch the remote endpoint, so a
-    public query could make the server send HTTP requests anywhere."""
-    return bool(_SERVICE.search(_NOT_SYNTAX.sub(" ", text)))
-
-
-def states_its_dataset(text: str) -> bool:
-    """True if ``text`` has ``FROM`` or ``FROM NAMED`` clauses (the only use of ``FROM``)."""
-    return bool(_FROM.search(_NOT_SYNTAX.sub(" ", text)))
 
 
 class OxigraphStore:
@@ -286,7 +169,7 @@ class OxigraphStore:
                named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
         """Run a public, read-only query and serialise its answer with Oxigraph's writers.
 
-        ``formats`` names the format for each kind of answer (see :func:`kb.results.negotiate`);
+        ``formats`` names the format for each kind of answer (see :func:`kb.sparql.results.negotiate`);
         relative IRIs in the query are resolved against ``base_iri``.
         With no dataset given, the default graph is the union of all graphs; a given
         ``default_graphs`` / ``named_graphs`` replaces the query's own ``FROM`` clauses.
@@ -515,7 +398,7 @@ def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Tri
     """Parse an RDF document into triples of rdflib terms (named graphs are merged).
 
     ``format`` is ``xml`` (RDF/XML), ``turtle`` or ``ntriples``. The caller makes
-    untrusted RDF/XML safe first (no DTD: see :mod:`kb.srdl`); this parser never
+    untrusted RDF/XML safe first (no DTD: see :mod:`kb.robot.srdl`); this parser never
     fetches anything.
 
     Raises

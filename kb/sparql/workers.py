@@ -8,7 +8,7 @@ waits for the answer at most the time limit and, past it, kills the process (SIG
 which really ends the work and gives its memory back, and starts a fresh one. The same
 happens to a worker whose resident memory passes the memory limit while it works.
 
-Workers are plain ``python -m kb.query_workers STORE GENERATION`` subprocesses (no
+Workers are plain ``python -m kb.sparql.workers STORE GENERATION`` subprocesses (no
 ``fork`` of the threaded server, no re-import of the server's ``__main__``), spoken to
 over their stdin and stdout with length-prefixed pickles of plain data: only this module
 sends them, to processes it started itself. A read-only pyoxigraph handle is a snapshot
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import kb.errors
 from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError
-from kb.results import Answer, Negotiated
+from kb.sparql.results import Answer, Negotiated
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ class _Worker:
         # directory first on sys.path, so the worker runs the server's own code whether
         # that is installed or a source tree.
         process = subprocess.Popen(
-            [sys.executable, "-m", "kb.query_workers", str(store_path.resolve()), str(generation)],
+            [sys.executable, "-m", "kb.sparql.workers", str(store_path.resolve()), str(generation)],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, cwd=_ROOT,
             start_new_session=True)  # a Ctrl-C meant for the server is not the workers'
         return cls(process)

@@ -22,7 +22,7 @@ from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 import kb
 from kb.errors import NotFound
-from kb.grid import OccupancyGrid, to_pgm, to_png, to_yaml
+from kb.mapping.grid import OccupancyGrid, to_pgm, to_png, to_yaml
 from kb.literals import double, integer
 from kb.knowledge import KnowledgeBase
 from kb.store import Triple

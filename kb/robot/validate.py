@@ -4,7 +4,7 @@
 would and reports every problem it finds, not only the first, as :class:`Finding` s. An
 *error* means the description is wrong or inconsistent (the service may refuse it or
 misread it); a *warning* means it is suspicious but usable. A URDF is validated through the
-SRDL :func:`kb.urdf.read_urdf` makes of it, which is what ``urdf2srdl`` writes.
+SRDL :func:`kb.robot.urdf.read_urdf` makes of it, which is what ``urdf2srdl`` writes.
 
 The checks, by ``Finding.check`` (and how each is made):
 
@@ -12,7 +12,7 @@ The checks, by ``Finding.check`` (and how each is made):
   child link and one URDF name; each pose matrix has its sixteen entries as numbers; the
   robot names its root link; each link has a URDF name (a warning).
 - ``missing-link``, ``single-parent``, ``single-root``, ``cycle`` (a SPARQL query reads the
-  joint/link edges, :func:`kb.robot_model.tree_problems` walks them): the joints make one
+  joint/link edges, :func:`kb.robot.model.tree_problems` walks them): the joints make one
   tree.
 - ``root-link`` (SPARQL): the link the robot names is the tree's root; a description
   without a robot individual gets a warning.
@@ -21,11 +21,11 @@ The checks, by ``Finding.check`` (and how each is made):
 - ``relative-to`` (SPARQL): each joint's matrix is ``knowrob:relativeTo`` the matrix of its
   parent link's joint, as in KnowRob's Proprioception chains.
 - ``joint-pose`` (the robot model): a joint without a pose, below which nothing can be placed.
-- ``base-laser`` (:mod:`kb.kinematics`, warning): no base laser the service can find and
+- ``base-laser`` (:mod:`kb.robot.kinematics`, warning): no base laser the service can find and
   place, or several at different heights.
 - ``unknown-extent`` (the robot model, warning): collision geometry (a mesh not found or
   not readable) the bounding box must leave out.
-- ``below-floor`` (:mod:`kb.kinematics`, warning): collision geometry more than 2 cm below
+- ``below-floor`` (:mod:`kb.robot.kinematics`, warning): collision geometry more than 2 cm below
   the root link's frame at all joints 0; the service takes that frame as the floor.
 - ``functional-property`` (SPARQL over the validation axioms): a functional property with
   two different values; OWL calls that inconsistent, so it is an error.
@@ -37,7 +37,7 @@ The checks, by ``Finding.check`` (and how each is made):
 
 The reasoning uses ``ontologies/srdl.ttl`` and ``ontologies/srdl-validation.ttl`` (KnowRob's
 domains, ranges and functional properties, and the disjointness of links, joints, robots and
-matrices), with the `reasonable` OWL 2 RL reasoner of :mod:`kb.reasoning`. The checks are
+matrices), with the `reasonable` OWL 2 RL reasoner of :mod:`kb.robot.reasoning`. The checks are
 SPARQL queries over an in-memory :class:`~kb.store.OxigraphStore`, the reasoner, pyshacl or
 numpy; Python only makes one filtering pass to hand pyshacl and the reasoner the triples
 they need, and loops over findings, joints or matrices, never over triples.
@@ -58,14 +58,14 @@ import numpy as np
 from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS
 
-from kb import kinematics
+from kb.robot import kinematics
 from kb.errors import BadInput
-from kb.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
-from kb.robot_model import Joint, Link, RobotModel, tree_problems
-from kb.robots import checked_description, description_format, document_base_iri
-from kb.srdl import model_from_srdl, parse_srdl
+from kb.robot.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
+from kb.robot.model import Joint, Link, RobotModel, tree_problems
+from kb.robot.description import checked_description, description_format, document_base_iri
+from kb.robot.srdl import model_from_srdl, parse_srdl
 from kb.store import OxigraphStore, Triple, parse_rdf
-from kb.urdf import parse_urdf_document, read_urdf
+from kb.robot.urdf import parse_urdf_document, read_urdf
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
 __all__ = ["Finding", "Report", "validate_description", "SEVERITIES", "TOLERANCE", "FLOOR_MARGIN"]
@@ -595,7 +595,7 @@ def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str
             f"{_short(individual)} has two values for {_short(prop)}, {_show(first)} and {_show(second)}, "
             f"but {_short(prop)} is functional (one value each): OWL calls this inconsistent, and "
             "a reasoner that loads KnowRob's ontology stops there. Keep the right value and remove the other"))
-    # The service reads the individual that names the root link as the robot (kb.srdl), so
+    # The service reads the individual that names the root link as the robot (kb.robot.srdl), so
     # for the reasoner it is a knowrob:Robot whatever class the file gives it.
     assumed = [(URIRef(robot), RDF.type, KNOWROB.Robot) for robot in robots]
     store.add_to_graph(_ASSUMED, assumed)
@@ -657,7 +657,7 @@ def _urdf_findings(error: BadInput) -> list[Finding]:
 
 
 def _number(value) -> float:
-    """The number a literal writes, NaN if it is not one (the datatype is ignored, as kb.srdl does)."""
+    """The number a literal writes, NaN if it is not one (the datatype is ignored, as kb.robot.srdl does)."""
     if not isinstance(value, Literal):
         return math.nan
     try:

@@ -24,17 +24,17 @@ from dataclasses import dataclass, field
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
 
-from kb.environments import environment_facts
+from kb.service.environments import environment_facts
 from kb.errors import BadInput, Conflict
-from kb.grid import band_layers, layer_index, project_layers
+from kb.mapping.grid import band_layers, layer_index, project_layers
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, integer, now_literal
-from kb.maps import (MapRecord, generated_map_id, map_header, read_map,
-                     software_agent, store_grid_files)
-from kb.octomap import OctoMap, read_octomap
-from kb.robots import (RobotInfo, load_robot_model, register_robot, robot_exists, robot_info,
-                       stored_robot_info)
+from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, software_agent,
+                             store_grid_files)
+from kb.mapping.octomap import OctoMap, read_octomap
+from kb.robot.description import RobotInfo, robot_info
+from kb.service.robots import load_robot_model, register_robot, robot_exists, stored_robot_info
 from kb.vocab import RE
 
 #: Kinds of map that come back with every answer for the environment, as they are.
@@ -334,3 +334,9 @@ class MapService:
 
 def _octomap_role(record: MapRecord) -> str:
     return "ot" if "ot" in record.files else "bt"
+
+
+def map_service(knowledge_base: KnowledgeBase) -> MapService:
+    """The one :class:`MapService` of ``knowledge_base``, shared by all its threads (one set
+    of map locks, one set of kept answers)."""
+    return knowledge_base.component(MapService)

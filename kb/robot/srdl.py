@@ -31,7 +31,7 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, SKOS
 
 from kb.errors import BadInput
-from kb.robot_model import Joint, Link, RobotModel, Shape, shape_box
+from kb.robot.model import Joint, Link, RobotModel, Shape, shape_box
 from kb.store import parse_rdf
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 

@@ -1,7 +1,7 @@
 """2D occupancy grids cut from an OctoMap, and ROS ``map_server`` files in and out.
 
 Axis convention: the grid's cell ``cells[r, c]`` is the voxel column ``(x_min + c,
-y_min + r)`` in octomap voxel indices (see :mod:`kb.octomap`), so row 0 is the *lowest*
+y_min + r)`` in octomap voxel indices (see :mod:`kb.mapping.octomap`), so row 0 is the *lowest*
 y, as ROS stores ``nav_msgs/OccupancyGrid``; the PGM/PNG image is flipped, its first row
 the highest y, as ``map_server`` reads it. Cell values: 100 occupied, 0 free, -1 unknown.
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from kb.compiled import kernel
 from kb.errors import BadInput
-from kb.octomap import OctoMap, occupancy_log_odds
+from kb.mapping.octomap import OctoMap, occupancy_log_odds
 
 #: Most cells a grid (extracted or uploaded) may have: 50 M, e.g. 7000 x 7000, 350 m a
 #: side at 5 cm. Extraction needs at most 5 bytes a cell (the int8 grid, and an int32

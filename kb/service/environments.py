@@ -16,15 +16,15 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
 
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
-from kb.grid import read_map_server, to_pgm
+from kb.mapping.grid import read_map_server, to_pgm
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, now_literal
-from kb.maps import (content_map_id, file_triples, map_header, read_map,
+from kb.service.maps import (content_map_id, file_triples, map_header, read_map,
                      store_file, store_grid_files)
-from kb.octomap import OT_HEADER, OctoMap, read_octomap
-from kb.robots import description_format, document_base_iri
-from kb.srdl import parse_srdl
+from kb.mapping.octomap import OT_HEADER, OctoMap, read_octomap
+from kb.robot.description import description_format, document_base_iri
+from kb.robot.srdl import parse_srdl
 from kb.store import Triple
 from kb.vocab import KNOWROB, RE, ROBOEARTH
 
@@ -279,7 +279,7 @@ def upload_occupancy_map(knowledge_base: KnowledgeBase, uid: str, yaml_data: byt
     Raises
     ------
     BadInput
-        The YAML or image is malformed or they disagree (see :func:`kb.grid.read_map_server`).
+        The YAML or image is malformed or they disagree (see :func:`kb.mapping.grid.read_map_server`).
     """
     facts = environment_facts(knowledge_base, uid)
     check_size(knowledge_base, yaml_data, "map YAML")

@@ -1,0 +1,1 @@
+"""3D maps and 2D grids: OctoMap decoding and encoding, slices and projections, map_server files."""
