@@ -50,9 +50,12 @@ def octomap_leaves(path: Path) -> ReferenceLeaves:
     else:
         tree = pyoctomap.OcTree(0.1)
         assert tree.readBinary(str(path)), f"octomap cannot read {path}"
+    return _tree_leaves(tree, isinstance(tree, pyoctomap.ColorOcTree))
+
+
+def _tree_leaves(tree, with_color: bool) -> ReferenceLeaves:
     resolution = tree.getResolution()
     centres, sizes, log_odds, colors = [], [], [], []
-    with_color = isinstance(tree, pyoctomap.ColorOcTree)
     gc.disable()  # millions of small lists: generational GC would rescan them over and over
     try:
         for leaf in tree.begin_leafs():
@@ -91,3 +94,58 @@ def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,
                 np.maximum.at(state, (rows + dy, cols + dx), value[chosen])
     cells = np.select([state == 2, state == 1], [100, 0], -1).astype(np.int8)
     return cells, (x_min * leaves.resolution, y_min * leaves.resolution)
+
+
+def leaf_voxels(corner: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Every finest voxel (its index) of every leaf, leaf by leaf, in numpy."""
+    corner = np.asarray(corner, np.int64).reshape(-1, 3)
+    size = np.asarray(size, np.int64).reshape(-1)
+    parts = []
+    for edge in np.unique(size):
+        chosen = corner[size == edge]
+        offsets = np.stack(np.meshgrid(*[np.arange(edge)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        parts.append((chosen[:, None, :] + offsets[None, :, :]).reshape(-1, 3))
+    return np.concatenate(parts) if parts else np.zeros((0, 3), np.int64)
+
+
+def reference_fusion(resolution: float, updates, start: Path | None = None) -> ReferenceLeaves:
+    """octomap's own fusion: ``updateNode`` on every finest voxel of every update leaf, each
+    ``updates`` entry ``(corner, size, log_odds)`` in turn, into the tree read from
+    ``start`` (or an empty one), then ``updateInnerOccupancy``; the leaves it then holds.
+
+    pyoctomap has no ``prune()``: :func:`_prune` does what octomap's does, with
+    ``pruneNode`` on every inner node, deepest first.
+    """
+    tree = pyoctomap.OcTree(resolution)
+    if start is not None and Path(start).suffix == ".ot":
+        tree = tree.read(str(start))
+        assert tree is not None, f"octomap cannot read {start}"
+    elif start is not None:
+        assert tree.readBinary(str(start)), f"octomap cannot read {start}"
+    for corner, size, log_odds in updates:
+        log_odds = np.asarray(log_odds, np.float32)
+        for value in np.unique(log_odds):
+            chosen = log_odds == value
+            centres = (leaf_voxels(corner[chosen], size[chosen]) + 0.5) * resolution
+            tree.updateNodes(centres, float(value))
+    tree.updateInnerOccupancy()
+    _prune(tree)
+    return _tree_leaves(tree, isinstance(tree, pyoctomap.ColorOcTree))
+
+
+def _prune(tree) -> None:
+    """octomap's ``OcTreeBaseImpl::prune``: ``pruneNode`` at each depth from the deepest
+    inner level up to the root (a node is found again by its centre and depth)."""
+    inner: dict[int, list] = {}
+    gc.disable()
+    try:
+        for node in tree.begin_tree():
+            if node.getDepth() < tree.getTreeDepth():
+                inner.setdefault(node.getDepth(), []).append(np.array(node.getCoordinate()))
+    finally:
+        gc.enable()
+    for depth in sorted(inner, reverse=True):
+        for centre in inner[depth]:
+            found = tree.search(centre, depth)
+            if found is not None:
+                tree.pruneNode(found)

@@ -684,6 +684,108 @@ def write_bt(octomap: OctoMap) -> bytes:
     return header + (records.tobytes() if nodes else b"")
 
 
+def write_ot(octomap: OctoMap) -> bytes:
+    """Encode the leaves as an ``OcTree`` ``.ot`` file, as octomap's ``write``: every node
+    depth first, its float32 log-odds then a byte whose bit ``i`` says child ``i``
+    follows. Leaves keep their log-odds exactly; an inner node carries its children's
+    maximum, as after octomap's ``updateInnerOccupancy``. Colours are not written.
+
+    Raises
+    ------
+    BadInput
+        A leaf is misaligned, outside the tree, or overlaps another.
+    """
+    resolution = float(octomap.resolution)
+    origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
+    size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
+    log_odds = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1)
+    if size.size == 1 and size[0] == 2 ** TREE_DEPTH and (origin == -KEY_OFFSET).all():
+        level, code = np.full(1, TREE_DEPTH, np.int64), np.zeros(1, np.int64)  # the root alone
+    else:
+        level = TREE_DEPTH - _leaf_depth(origin, size)
+        code = _morton(np.ascontiguousarray(origin + KEY_OFFSET))
+    order = np.argsort(code, kind="stable")
+    code, level, log_odds = code[order], level[order], log_odds[order]
+    if code.size > 1 and (code[1:] < code[:-1] + (np.int64(1) << (3 * level[:-1]))).any():
+        raise BadInput("leaves overlap: a leaf contains another leaf or appears twice")
+    nodes = _ot_nodes(code, level, log_odds, np.zeros(0, np.float32), np.zeros(0, np.uint8))
+    values = np.empty(nodes, np.float32)
+    masks = np.empty(nodes, np.uint8)
+    _ot_nodes(code, level, log_odds, values, masks)
+    records = np.empty(nodes, dtype=[("log_odds", "<f4"), ("children", "u1")])
+    records["log_odds"] = values
+    records["children"] = masks
+    header = (f"{OT_HEADER.decode()}\n"
+              "# (feel free to add / change comments, but leave the first line as it is!)\n#\n"
+              f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
+    return header + records.tobytes()
+
+
+@kernel
+def _ot_nodes(code, level, log_odds, values, masks):
+    """The ``.ot`` node records (log-odds, child mask) of leaves sorted by Morton code,
+    depth first; counts them only when ``values`` is empty. Returns the node count.
+
+    Ancestors are opened as a leaf needs them (their record reserved, depth first) and
+    closed, with their children's maximum, when a leaf lies outside them.
+    """
+    write = values.shape[0] > 0
+    open_base = np.empty(TREE_DEPTH + 1, np.int64)
+    open_level = np.empty(TREE_DEPTH + 1, np.int64)
+    open_record = np.empty(TREE_DEPTH + 1, np.int64)
+    open_max = np.empty(TREE_DEPTH + 1, np.float32)
+    top = 0
+    nodes = 0
+    lowest = np.float32(-np.finfo(np.float32).max)  # getMaxChildLogOdds of no children
+    for leaf in range(code.shape[0]):
+        lo = code[leaf]
+        # Close the open nodes this leaf lies outside of, each giving its maximum up.
+        while top > 0 and (lo >> (3 * open_level[top - 1])) != (open_base[top - 1] >> (3 * open_level[top - 1])):
+            top -= 1
+            if write:
+                values[open_record[top]] = open_max[top]
+            if top > 0 and open_max[top] > open_max[top - 1]:
+                open_max[top - 1] = open_max[top]
+        if top == 0 and level[leaf] < TREE_DEPTH:
+            open_base[0] = 0
+            open_level[0] = TREE_DEPTH
+            open_record[0] = nodes
+            open_max[0] = lowest
+            if write:
+                masks[nodes] = 0
+            nodes += 1
+            top = 1
+        # Open the inner nodes between the deepest open one and the leaf.
+        while top > 0 and open_level[top - 1] - 1 > level[leaf]:
+            child_level = open_level[top - 1] - 1
+            if write:
+                masks[open_record[top - 1]] |= np.uint8(1) << np.uint8((lo >> (3 * child_level)) & 7)
+            open_base[top] = (lo >> (3 * child_level)) << (3 * child_level)
+            open_level[top] = child_level
+            open_record[top] = nodes
+            open_max[top] = lowest
+            if write:
+                masks[nodes] = 0
+            nodes += 1
+            top += 1
+        if top > 0:
+            if write:
+                masks[open_record[top - 1]] |= np.uint8(1) << np.uint8((lo >> (3 * level[leaf])) & 7)
+            if log_odds[leaf] > open_max[top - 1]:
+                open_max[top - 1] = log_odds[leaf]
+        if write:
+            values[nodes] = log_odds[leaf]
+            masks[nodes] = 0
+        nodes += 1
+    while top > 0:
+        top -= 1
+        if write:
+            values[open_record[top]] = open_max[top]
+        if top > 0 and open_max[top] > open_max[top - 1]:
+            open_max[top - 1] = open_max[top]
+    return nodes
+
+
 def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Depth of each leaf from its size; checks sizes, alignment and the key range."""
     if size.size == 0:
@@ -699,13 +801,30 @@ def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:
     return TREE_DEPTH - np.log2(size).round().astype(np.int64)
 
 
-def _morton(key: np.ndarray) -> np.ndarray:
-    """Interleave the 16 key bits of x, y, z (x lowest), octomap's child order."""
+@kernel
+def _morton(key):
+    """Interleave the 16 key bits of x, y, z (x lowest), octomap's child order: the
+    Morton code of each row of ``key`` (octomap keys), so that a depth-first walk of the
+    tree lists leaves by increasing code."""
     code = np.zeros(key.shape[0], np.int64)
-    for bit in range(TREE_DEPTH):
-        for axis in range(3):
-            code |= ((key[:, axis] >> bit) & 1) << (3 * bit + axis)
+    for row in range(key.shape[0]):
+        value = np.int64(0)
+        for bit in range(TREE_DEPTH):
+            for axis in range(3):
+                value |= ((np.int64(key[row, axis]) >> bit) & 1) << (3 * bit + axis)
+        code[row] = value
     return code
+
+
+@kernel
+def _unmorton(code):
+    """The keys (x, y, z) of Morton codes: the inverse of :func:`_morton`."""
+    key = np.zeros((code.shape[0], 3), np.int64)
+    for row in range(code.shape[0]):
+        for bit in range(TREE_DEPTH):
+            for axis in range(3):
+                key[row, axis] |= ((code[row] >> (3 * bit + axis)) & 1) << bit
+    return key
 
 
 def octomap_from_voxels(occupied: np.ndarray, free: np.ndarray, resolution: float,

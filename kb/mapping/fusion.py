@@ -1,0 +1,318 @@
+"""Fusing log-odds updates into an OctoMap, exactly as octomap does.
+
+octomap's ``OccupancyOcTreeBase::updateNode(key, log_odds_update)`` changes one finest
+voxel: it leaves a voxel alone that already sits at the clamping bound the update pushes
+towards (the early abort: ``update >= 0`` and ``l >= clamping_thres_max``, or
+``update <= 0`` and ``l <= clamping_thres_min``), else adds the update in float32 and
+clamps (``updateNodeLogOdds``); a voxel the tree does not know starts at log-odds 0 (a new
+``OcTreeNode``). A pruned leaf is expanded into eight copies first, so a leaf stands for
+each of its voxels. ``updateInnerOccupancy`` then sets every inner node to its children's
+maximum and ``prune`` merges, bottom up, eight leaf children whose log-odds are equal
+(``isNodeCollapsible`` compares with ``==``; the parent takes child 0's value).
+
+The result therefore depends on the voxels' values only, never on the order of the
+updates or on when octomap pruned on the way: this module computes it without visiting
+voxels. Both trees are aligned cubes along the Morton curve (octomap's child order, x
+lowest), one compiled walk descends into a region only while one tree has leaves finer
+than the region, and one compiled pass over the resulting leaves, in Morton order, prunes
+them with a stack. :func:`fuse_log_odds` is the one entry point; :func:`fuse_octomaps`
+fuses every leaf of an update tree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kb.compiled import kernel
+from kb.errors import BadInput
+from kb.mapping.octomap import (FREE_LOG_ODDS, KEY_OFFSET, OCCUPIED_LOG_ODDS, TREE_DEPTH,
+                                OctoMap, _unmorton)
+
+#: octomap's default clamping bounds (``OccupancyOcTreeBase``'s constructor: probabilities
+#: 0.1192 and 0.971), as float32 log-odds. A ``.bt``/``.ot`` file does not store them.
+CLAMPING_MIN = FREE_LOG_ODDS
+CLAMPING_MAX = OCCUPIED_LOG_ODDS
+
+
+@dataclass(frozen=True)
+class Fused:
+    """The outcome of a fusion.
+
+    Attributes
+    ----------
+    octomap : OctoMap
+        The new pruned tree (an ``OcTree``), leaves in Morton (depth-first) order.
+    changed_voxels : int
+        Finest voxels whose log-odds changed (a voxel the tree did not know counts).
+    """
+
+    octomap: OctoMap
+    changed_voxels: int
+
+
+def fuse_octomaps(tree: OctoMap, update: OctoMap, *, clamping_min: float = CLAMPING_MIN,
+                  clamping_max: float = CLAMPING_MAX) -> Fused:
+    """Fuse every finest voxel of every leaf of ``update`` (its log-odds) into ``tree``.
+
+    Raises
+    ------
+    BadInput
+        The resolutions differ (``resolution_mismatch``), or see :func:`fuse_log_odds`.
+    """
+    if update.resolution != tree.resolution:
+        raise BadInput(f"the update's resolution is {update.resolution!r} m, the map's is "
+                       f"{tree.resolution!r} m; an update must have the map's resolution",
+                       code="resolution_mismatch")
+    return fuse_log_odds(tree, update.origin, update.size, update.log_odds,
+                         clamping_min=clamping_min, clamping_max=clamping_max)
+
+
+def fuse_log_odds(tree: OctoMap, origin: np.ndarray, size: np.ndarray | None,
+                  log_odds: np.ndarray, *, clamping_min: float = CLAMPING_MIN,
+                  clamping_max: float = CLAMPING_MAX) -> Fused:
+    """Fuse log-odds updates at keys into ``tree`` and return the new pruned tree.
+
+    The result equals, leaf for leaf, octomap's ``updateNode(key, log_odds)`` on each
+    updated voxel, then ``updateInnerOccupancy()`` and ``prune()``.
+
+    Parameters
+    ----------
+    tree : OctoMap
+        The stored tree; its leaves must not overlap.
+    origin : ndarray of int, shape (n, 3)
+        Voxel index (octomap key minus 32768) of each update's lower corner.
+    size : ndarray of int, shape (n,), or None
+        Edge of each update's cube in voxels (a power of two, aligned); ``None`` for
+        single voxels. Every voxel of a cube gets the cube's log-odds.
+    log_odds : ndarray of float, shape (n,)
+        The update of each cube, added in float32 as octomap does.
+    clamping_min, clamping_max : float
+        The tree's clamping bounds, log-odds (octomap's defaults unless given).
+
+    Returns
+    -------
+    Fused
+        The new tree (an ``OcTree`` at ``tree``'s resolution) and how many voxels changed.
+
+    Raises
+    ------
+    BadInput
+        Arrays of the wrong shape, a misaligned or out-of-range cube, cubes that overlap
+        (a voxel may be updated once per call), a NaN update, or clamping bounds in the
+        wrong order.
+    """
+    origin = np.asarray(origin, dtype=np.int64).reshape(-1, 3) if np.size(origin) else np.zeros((0, 3), np.int64)
+    n = origin.shape[0]
+    size = np.ones(n, np.int64) if size is None else np.asarray(size, dtype=np.int64).reshape(-1)
+    values = np.asarray(log_odds, dtype=np.float32).reshape(-1)
+    if size.shape != (n,) or values.shape != (n,):
+        raise BadInput(f"origin has {n} rows but size has {size.shape[0]} and log_odds "
+                       f"{values.shape[0]}; they must agree")
+    if np.isnan(values).any():
+        raise BadInput("an update's log-odds is NaN")
+    low, high = np.float32(clamping_min), np.float32(clamping_max)
+    if not low < 0 < high:
+        raise BadInput(f"clamping bounds must satisfy min < 0 < max, got {low} and {high}")
+    stored = _intervals(tree.origin, tree.size, tree.log_odds, "the map")
+    updates = _intervals(origin, size, values, "the update")
+    out_lo, out_level, out_values, count, changed = _overlay(*stored, *updates, low, high)
+    out_lo, out_level, out_values = out_lo[:count], out_level[:count], out_values[:count]
+    kept = _prune(out_lo, out_level, out_values)
+    key = _unmorton(out_lo[:kept])
+    leaves = OctoMap(tree.resolution, "OcTree", key - KEY_OFFSET,
+                     (np.int64(1) << out_level[:kept]), out_values[:kept])
+    return Fused(leaves, int(changed))
+
+
+def _intervals(origin: np.ndarray, size: np.ndarray, values: np.ndarray,
+               what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each cube as a Morton interval ``[lo, hi)`` with its level (log2 of its edge) and
+    value, sorted by ``lo``; misaligned, out-of-range and overlapping cubes are refused."""
+    origin = np.ascontiguousarray(origin, dtype=np.int64).reshape(-1, 3)
+    size = np.ascontiguousarray(size, dtype=np.int64).reshape(-1)
+    values = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
+    lo, level, bad = _cubes(origin, size)
+    if bad >= 0:
+        raise BadInput(f"{what}: the cube at voxel {tuple(int(v) for v in origin[bad])} with "
+                       f"edge {int(size[bad])} is not an aligned power-of-two cube inside the "
+                       "tree's key range [-32768, 32768)", code="bad_octomap")
+    if lo.size > 1 and (lo[1:] < lo[:-1]).any():  # a decoded tree is in order already
+        order = np.argsort(lo, kind="stable")
+        lo, level, values = lo[order], level[order], values[order]
+    hi = lo + (np.int64(1) << (3 * level))
+    if lo.size > 1 and (lo[1:] < hi[:-1]).any():
+        raise BadInput(f"{what} has cubes that overlap", code="overlapping_leaves")
+    return lo, hi, level, values
+
+
+@kernel
+def _cubes(origin, size):
+    """Morton code of each cube's lower corner and its level; the first bad cube's row
+    (misaligned, not a power of two, outside the key range), or -1."""
+    n = size.shape[0]
+    lo = np.empty(n, np.int64)
+    level = np.empty(n, np.int64)
+    for row in range(n):
+        edge = size[row]
+        if edge < 1 or edge > (1 << TREE_DEPTH) or (edge & (edge - 1)) != 0:
+            return lo, level, row
+        code = np.int64(0)
+        for axis in range(3):
+            key = origin[row, axis] + KEY_OFFSET
+            if key < 0 or key + edge > (1 << TREE_DEPTH) or key % edge != 0:
+                return lo, level, row
+            for bit in range(TREE_DEPTH):
+                code |= ((key >> bit) & 1) << (3 * bit + axis)
+        lo[row] = code
+        cube_level = 0
+        while (np.int64(1) << cube_level) < edge:
+            cube_level += 1
+        level[row] = cube_level
+    return lo, level, -1
+
+
+@kernel
+def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
+    """Walk the key space from the root, splitting a region while both trees have leaves
+    in it and either has more than one or one larger than it... (see below); returns
+    ``(lo, level, log_odds, regions, changed voxels)``, the first ``regions`` entries of
+    the arrays being the fused leaves in Morton order.
+
+    A region one leaf of each tree covers gets the fused log-odds; in a region only one
+    tree reaches, the map's leaves stay as they are and the update's are fused into
+    voxels the map does not know. A region's leaves are found by binary search within
+    its parent's, so the walk costs the paths down to the updates, not the whole map.
+    """
+    capacity = s_lo.shape[0] + 8 * u_lo.shape[0] + 8
+    out_lo = np.empty(capacity, np.int64)
+    out_level = np.empty(capacity, np.int64)
+    out_val = np.empty(capacity, np.float32)
+    stack = 8 * (TREE_DEPTH + 1)
+    region = np.empty(stack, np.int64)
+    level = np.empty(stack, np.int64)
+    bounds = np.empty((stack, 4), np.int64)  # the parent's ranges of s and u leaves
+    region[0] = 0
+    level[0] = TREE_DEPTH
+    bounds[0, 0] = 0
+    bounds[0, 1] = s_lo.shape[0]
+    bounds[0, 2] = 0
+    bounds[0, 3] = u_lo.shape[0]
+    top = 1
+    emitted = 0
+    changed = 0
+    while top > 0:
+        top -= 1
+        a = region[top]
+        lvl = level[top]
+        b = a + (np.int64(1) << (3 * lvl))
+        ps0, ps1, pu0, pu1 = bounds[top, 0], bounds[top, 1], bounds[top, 2], bounds[top, 3]
+        s0 = ps0 + np.searchsorted(s_hi[ps0:ps1], a, side="right")
+        s1 = ps0 + np.searchsorted(s_lo[ps0:ps1], b, side="left")
+        u0 = pu0 + np.searchsorted(u_hi[pu0:pu1], a, side="right")
+        u1 = pu0 + np.searchsorted(u_lo[pu0:pu1], b, side="left")
+        if u1 <= u0 or s1 <= s0:
+            # One tree only. Aligned cubes nest, so a leaf larger than the region holds
+            # it all, and only the region is emitted.
+            only_map = u1 <= u0
+            first, last = (s0, s1) if only_map else (u0, u1)
+            if emitted + (last - first) > capacity:
+                capacity = 2 * capacity + (last - first)
+                grown_lo = np.empty(capacity, out_lo.dtype)
+                grown_lo[:emitted] = out_lo[:emitted]
+                out_lo = grown_lo
+                grown_level = np.empty(capacity, out_level.dtype)
+                grown_level[:emitted] = out_level[:emitted]
+                out_level = grown_level
+                grown_val = np.empty(capacity, out_val.dtype)
+                grown_val[:emitted] = out_val[:emitted]
+                out_val = grown_val
+            for i in range(first, last):
+                if only_map:
+                    cube_lo, cube_level, value = s_lo[i], s_level[i], s_val[i]
+                else:
+                    cube_lo, cube_level = u_lo[i], u_level[i]
+                    value = np.float32(0.0) + u_val[i]  # a new node's log-odds is 0
+                    # updateNodeLogOdds's clamping (written twice: numba cannot call
+                    # a kernel's wrapper)
+                    value = low if value < low else (high if value > high else value)
+                if cube_level > lvl:
+                    cube_lo, cube_level = a, lvl
+                if not only_map:
+                    changed += np.int64(1) << (3 * cube_level)
+                out_lo[emitted] = cube_lo
+                out_level[emitted] = cube_level
+                out_val[emitted] = value
+                emitted += 1
+            continue
+        s_whole = s1 - s0 == 1 and s_lo[s0] <= a and s_hi[s0] >= b
+        u_whole = u1 - u0 == 1 and u_lo[u0] <= a and u_hi[u0] >= b
+        if s_whole and u_whole:
+            # octomap's updateNode on a known voxel: no change at the bound the update
+            # pushes towards (its early abort), else a float32 add and clamping
+            # (updateNodeLogOdds).
+            update, stored = u_val[u0], s_val[s0]
+            if (update >= 0 and stored >= high) or (update <= 0 and stored <= low):
+                value = stored
+            else:
+                value = stored + update
+                value = low if value < low else (high if value > high else value)
+            if value != stored:
+                changed += np.int64(1) << (3 * lvl)
+            if emitted == capacity:
+                capacity = 2 * capacity
+                grown_lo = np.empty(capacity, out_lo.dtype)
+                grown_lo[:emitted] = out_lo[:emitted]
+                out_lo = grown_lo
+                grown_level = np.empty(capacity, out_level.dtype)
+                grown_level[:emitted] = out_level[:emitted]
+                out_level = grown_level
+                grown_val = np.empty(capacity, out_val.dtype)
+                grown_val[:emitted] = out_val[:emitted]
+                out_val = grown_val
+            out_lo[emitted] = a
+            out_level[emitted] = lvl
+            out_val[emitted] = value
+            emitted += 1
+            continue
+        child = np.int64(1) << (3 * (lvl - 1))
+        for i in range(7, -1, -1):  # child 0 popped first: Morton order out
+            region[top] = a + i * child
+            level[top] = lvl - 1
+            bounds[top, 0] = s0
+            bounds[top, 1] = s1
+            bounds[top, 2] = u0
+            bounds[top, 3] = u1
+            top += 1
+    return out_lo, out_level, out_val, emitted, changed
+
+
+@kernel
+def _prune(lo, level, value):
+    """octomap's ``prune`` over leaves in Morton order, in place: whenever the last eight
+    kept leaves are the eight children of one node with equal log-odds, they become that
+    node (which takes child 0's value). Returns how many leaves are kept."""
+    top = 0
+    for i in range(lo.shape[0]):
+        lo[top] = lo[i]
+        level[top] = level[i]
+        value[top] = value[i]
+        top += 1
+        while top >= 8:
+            first = top - 8
+            lvl = level[first]
+            if lvl >= TREE_DEPTH or lo[first] % (np.int64(1) << (3 * (lvl + 1))) != 0:
+                break
+            step = np.int64(1) << (3 * lvl)
+            siblings = True
+            for j in range(1, 8):
+                if (level[first + j] != lvl or lo[first + j] != lo[first] + j * step
+                        or not value[first + j] == value[first]):
+                    siblings = False
+                    break
+            if not siblings:
+                break
+            level[first] = lvl + 1
+            top = first + 1
+    return top
