@@ -115,3 +115,10 @@ class CorruptData(RoboEarthError):
 
     status = 500
     code = "corrupt_data"
+
+
+class ServiceUnavailable(RoboEarthError):
+    """The server holds as much of this kind of work as it may; retry later (503)."""
+
+    status = 503
+    code = "unavailable"

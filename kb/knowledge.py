@@ -20,7 +20,7 @@ from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, de
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
-RESOURCE_KINDS = ("environments", "robots", "maps")
+RESOURCE_KINDS = ("environments", "robots", "maps", "events", "jobs", "subscriptions", "deliveries")
 
 __all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
 

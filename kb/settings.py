@@ -65,6 +65,15 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def _flag(text: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off", ""):
+        return False
+    raise ValueError(f"expected true or false, got {text!r}")
+
+
 def _base_iri(text: str) -> str:
     if not text.startswith(("http://", "https://")) or not text.endswith("/"):
         raise ValueError(f"expected an http(s) IRI ending in '/', got {text!r}")
@@ -95,6 +104,33 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("ground_clearance", 0.05,
             "Metres above the floor where a navigation map's height band starts, "
             "so that the floor itself is not an obstacle.", _non_negative_float),
+    Setting("background_workers", 1,
+            "Threads in each server process that remake maps after a new OctoMap revision, "
+            "send webhook deliveries and drop expired events; 0 for none.", _non_negative_int),
+    Setting("remake_queue_limit", 1000,
+            "Most map remaking jobs kept pending; a revision's jobs beyond it are not queued "
+            "(those maps are made on the next request instead).", _positive_int),
+    Setting("job_lease", 300.0,
+            "Seconds a claimed remaking job stays claimed; after that (its worker died) "
+            "another worker takes it up.", _positive_float),
+    Setting("event_retention", 86400.0,
+            "Seconds events are kept in the store for Last-Event-ID resumption.", _positive_float),
+    Setting("event_poll_interval", 0.25,
+            "Seconds between an event stream's looks at the store for new events.", _positive_float),
+    Setting("sse_max_clients", 8,
+            "Most event streams (GET /api/events) one process holds open at once; more are "
+            "answered 503 so that streams never take every server thread.", _positive_int),
+    Setting("sse_max_seconds", 300.0,
+            "Seconds an event stream stays open before the server ends it (clients reconnect "
+            "with Last-Event-ID).", _positive_float),
+    Setting("webhook_allow_private", False,
+            "Allow webhook callbacks to loopback, link-local and private addresses (tests, "
+            "closed networks); refused by default.", _flag),
+    Setting("webhook_max_attempts", 6,
+            "Attempts of a webhook delivery before it is marked failed.", _positive_int),
+    Setting("webhook_retry_base", 2.0,
+            "Seconds before a failed delivery's first retry; each later retry waits twice "
+            "as long.", _positive_float),
 )
 
 _BY_NAME = {setting.name: setting for setting in SETTINGS}

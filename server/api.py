@@ -12,8 +12,13 @@ import functools
 from flask import Blueprint, Response, jsonify, request, url_for
 
 from kb.service.environments import (add_octomap_revision, attach_semantic_map,
-                             environment_record, list_environments, register_environment,
-                             upload_occupancy_map)
+                                     environment_facts, environment_record, is_current,
+                                     list_environments, list_revisions, merge_octomap_update,
+                                     register_environment, upload_occupancy_map)
+from kb.service.events import event_stream
+from kb.service.remaking import job_progress
+from kb.service.webhooks import (create_subscription, delete_subscription, list_deliveries,
+                                 list_subscriptions, subscription_record)
 from kb.errors import BadInput, UnsupportedMediaType
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, register_robot, robot_record
@@ -31,9 +36,14 @@ def requires_token(view):
     """Refuse the request (401, or 403 for a revoked token) without a valid bearer token."""
     @functools.wraps(view)
     def guarded(*args, **kwargs):
-        current_kb().tokens.authenticate(request.headers.get("Authorization"))
+        token_name()
         return view(*args, **kwargs)
     return guarded
+
+
+def token_name() -> str:
+    """The name of the request's token (checked again: cheap, and never stale)."""
+    return current_kb().tokens.authenticate(request.headers.get("Authorization"))
 
 
 def _upload(name: str, *, required: bool = True) -> tuple[bytes | None, str | None]:
@@ -91,7 +101,24 @@ def environment(uid: str):
 @requires_token
 def add_octomap(uid: str):
     octomap, name = _upload("octomap")
-    return jsonify(add_octomap_revision(current_kb(), uid, octomap, name)), 201
+    return jsonify(add_octomap_revision(current_kb(), uid, octomap, name, author=token_name())), 201
+
+
+@api.post("/environments/<uid>/octomap-updates")
+@requires_token
+def merge_octomap(uid: str):
+    update, name = _upload("octomap")
+    return jsonify(merge_octomap_update(current_kb(), uid, update, name, author=token_name())), 201
+
+
+@api.get("/environments/<uid>/revisions")
+def revisions(uid: str):
+    return jsonify(list_revisions(current_kb(), uid))
+
+
+@api.get("/environments/<uid>/remaking")
+def remaking(uid: str):
+    return jsonify(job_progress(current_kb(), environment_facts(current_kb(), uid)["iri"]))
 
 
 @api.post("/environments/<uid>/semantic-maps")
@@ -152,8 +179,15 @@ def map_request():
 
 @api.get("/maps/<map_id>")
 def map_metadata(map_id: str):
-    record = read_map(current_kb(), map_id)
-    return _turtle(record.iri) if _turtle_wanted() else jsonify(record.to_json(current_kb()))
+    knowledge_base = current_kb()
+    record = read_map(knowledge_base, map_id)
+    if _turtle_wanted():
+        return _turtle(record.iri)
+    body = record.to_json(knowledge_base)
+    environment = knowledge_base.uid_of(record.environment, "environments")
+    if environment is not None:
+        body["current"] = is_current(record, environment_facts(knowledge_base, environment))
+    return jsonify(body)
 
 
 @api.get("/maps/<map_id>.<role>")
@@ -174,4 +208,66 @@ def _not_modified(tag: str) -> Response:
     response = Response(status=304)
     response.set_etag(tag)
     response.headers["Cache-Control"] = IMMUTABLE
+    return response
+
+
+# -- subscribers: webhooks and the event stream -----------------------------------------
+
+def _json_body() -> object:
+    if not request.is_json:
+        raise UnsupportedMediaType("send this request as application/json")
+    body = request.get_json(silent=True)
+    if body is None:
+        raise BadInput("the request body is not valid JSON", code="bad_json")
+    return body
+
+
+@api.post("/subscriptions")
+def create_webhook():
+    owner = token_name()
+    record = create_subscription(current_kb(), _json_body(), owner)
+    response = jsonify(record)
+    response.status_code = 201
+    response.headers["Location"] = url_for("api.webhook", subscription_id=record["id"])
+    return response
+
+
+@api.get("/subscriptions")
+@requires_token
+def webhooks():
+    return jsonify(list_subscriptions(current_kb()))
+
+
+@api.get("/subscriptions/<subscription_id>")
+@requires_token
+def webhook(subscription_id: str):
+    return jsonify(subscription_record(current_kb(), subscription_id))
+
+
+@api.delete("/subscriptions/<subscription_id>")
+@requires_token
+def remove_webhook(subscription_id: str):
+    delete_subscription(current_kb(), subscription_id)
+    return Response(status=204)
+
+
+@api.get("/subscriptions/<subscription_id>/deliveries")
+@requires_token
+def deliveries(subscription_id: str):
+    return jsonify(list_deliveries(current_kb(), subscription_id))
+
+
+@api.get("/events")
+def events():
+    """Server-Sent Events of one environment (``?environment=UID``) or of all."""
+    knowledge_base = current_kb()
+    environment = request.args.get("environment")
+    iri = environment_facts(knowledge_base, environment)["iri"] if environment else None
+    after = request.headers.get("Last-Event-ID", request.args.get("last_event_id"))
+    if after is not None and (len(after) > 64 or not after.replace("-", "").isdigit()):
+        raise BadInput("Last-Event-ID must be an event id the server sent", code="bad_event_id")
+    stream = event_stream(knowledge_base, after, iri)  # 503 here if every slot is taken
+    response = Response(stream, mimetype="text/event-stream")  # closed by werkzeug: slot freed
+    response.headers["Cache-Control"] = "no-cache"
+    response.headers["X-Accel-Buffering"] = "no"  # nginx: pass each event on at once
     return response

@@ -48,6 +48,15 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     # Werkzeug refuses bodies over this before a view reads them (answered as 413).
     app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
     init_knowledge_base(app, knowledge_base)
+    if ready is None:
+        from kb.service.background import background_work
+
+        # Remaking maps, webhook deliveries and expiry run in this process's threads
+        # (ROBOEARTH_BACKGROUND_WORKERS=0 for none); they take their work from the store.
+        # A ready knowledge base (a test's) starts them itself when it wants them.
+        work = background_work(knowledge_base)
+        work.start()
+        atexit.register(work.stop)  # runs before close: atexit calls in reverse order
 
     from server.api import api
     from server.sparql import sparql

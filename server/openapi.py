@@ -94,6 +94,63 @@ def openapi_document() -> dict:
                 "parameters": [_path_uid()],
                 "requestBody": _multipart({"octomap": _FILE}, ["octomap"]),
                 "responses": {"201": {"description": "Added", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/octomap-updates": {"post": {
+                "summary": "Fuse a partial OctoMap (.bt/.ot, same resolution) into the current "
+                           "revision, as octomap's updateNode; the result is a new revision",
+                "security": _BEARER, "parameters": [_path_uid()],
+                "requestBody": _multipart({"octomap": _FILE}, ["octomap"]),
+                "responses": {"201": {"description": "The new revision", "content": _JSON_OBJECT},
+                              **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/revisions": {"get": {
+                "summary": "Every OctoMap revision, newest first, with its changes",
+                "parameters": [_path_uid()],
+                "responses": {"200": {"description": "Revisions", "content": _JSON_ARRAY},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/environments/{uid}/remaking": {"get": {
+                "summary": "Progress of the maps being remade after a new revision",
+                "parameters": [_path_uid()],
+                "responses": {"200": {"description": "Job counts and unfinished jobs", "content": _JSON_OBJECT},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/subscriptions": {
+                "get": {"summary": "List webhook subscriptions", "security": _BEARER,
+                        "responses": {"200": {"description": "Subscriptions", "content": _JSON_ARRAY},
+                                      "401": _ERROR, "403": _ERROR}},
+                "post": {"summary": "Subscribe a URL to events; the answer shows the signing secret once",
+                         "security": _BEARER,
+                         "requestBody": {"required": True, "content": {"application/json": {"schema": {
+                             "type": "object", "required": ["url"],
+                             "properties": {"url": {"type": "string"}, "environment": _UID,
+                                            "events": {"type": "array", "items": {
+                                                "type": "string",
+                                                "enum": ["octomap.revised", "map.generated", "map.superseded"]}}}}}}},
+                         "responses": {"201": {"description": "Subscribed", "content": _JSON_OBJECT},
+                                       **_WRITE_ERRORS}},
+            },
+            "/api/subscriptions/{subscription_id}": {
+                "get": {"summary": "One subscription (never its secret)", "security": _BEARER,
+                        "parameters": [_path_uid("subscription_id")],
+                        "responses": {"200": {"description": "The subscription", "content": _JSON_OBJECT},
+                                      "401": _ERROR, "403": _ERROR, "404": _ERROR}},
+                "delete": {"summary": "End a subscription", "security": _BEARER,
+                           "parameters": [_path_uid("subscription_id")],
+                           "responses": {"204": {"description": "Deleted"},
+                                         "401": _ERROR, "403": _ERROR, "404": _ERROR}},
+            },
+            "/api/subscriptions/{subscription_id}/deliveries": {"get": {
+                "summary": "A subscription's deliveries: state, attempts, next attempt, last outcome",
+                "security": _BEARER, "parameters": [_path_uid("subscription_id")],
+                "responses": {"200": {"description": "Deliveries", "content": _JSON_ARRAY},
+                              "401": _ERROR, "403": _ERROR, "404": _ERROR}}},
+            "/api/events": {"get": {
+                "summary": "Server-Sent Events: octomap.revised, map.generated, map.superseded",
+                "description": "Resumes after the Last-Event-ID header (or last_event_id); without it, "
+                               "starts with the next event.",
+                "parameters": [{"name": "environment", "in": "query", "required": False, "schema": _UID},
+                               {"name": "last_event_id", "in": "query", "required": False,
+                                "schema": {"type": "string", "pattern": "^[0-9]{20}-[0-9]{6}$"}}],
+                "responses": {"200": {"description": "The event stream",
+                                      "content": {"text/event-stream": {"schema": {"type": "string"}}}},
+                              "400": _ERROR, "404": _ERROR, "503": _ERROR}}},
             "/api/environments/{uid}/semantic-maps": {"post": {
                 "summary": "Attach a KnowRob semantic environment map (OWL)", "security": _BEARER,
                 "parameters": [_path_uid()],
@@ -139,10 +196,10 @@ def openapi_document() -> dict:
                 "responses": {"200": {"description": "The map", "content": _RESOURCE},
                               "400": _ERROR, "404": _ERROR}}},
             "/api/maps/{map_id}.{role}": {"get": {
-                "summary": "A map's file: pgm, yaml, png, zip (YAML + image), bt or ot",
+                "summary": "A map's file: pgm, yaml, png, zip (YAML + image), bt, ot, or changes (a remade map's changes, PNG)",
                 "parameters": [_path_uid("map_id"),
                                {"name": "role", "in": "path", "required": True,
-                                "schema": {"type": "string", "enum": ["pgm", "yaml", "png", "zip", "bt", "ot", "owl"]}}],
+                                "schema": {"type": "string", "enum": ["pgm", "yaml", "png", "zip", "bt", "ot", "owl", "changes"]}}],
                 "responses": {"200": {"description": "The file",
                                       "content": {"application/octet-stream": {"schema": _FILE}}},
                               "304": {"description": "Not modified (If-None-Match)"},

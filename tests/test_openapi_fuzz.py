@@ -16,7 +16,8 @@ from kb.settings import Settings  # noqa: E402
 from server.app import create_app  # noqa: E402
 
 _folder = tempfile.TemporaryDirectory()
-_knowledge_base = KnowledgeBase(Settings.load({"data": _folder.name, "query_time_limit": 2.0}, environ={}),
+_knowledge_base = KnowledgeBase(Settings.load({"data": _folder.name, "query_time_limit": 2.0,
+                                              "sse_max_seconds": 0.2}, environ={}),
                                 in_memory=True)
 seed_demo(_knowledge_base)
 map_service(_knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))

@@ -383,6 +383,62 @@ def difference_png(localization: OccupancyGrid, navigation: OccupancyGrid) -> tu
     return out.getvalue(), int(hidden.sum())
 
 
+#: Colours of a map's changes against its predecessor, the same on every page and legend.
+CHANGE_RGB = {
+    "newly_occupied": (214, 39, 40),   # red
+    "newly_free": (44, 160, 44),       # green
+    "now_unknown": (31, 119, 180),     # blue
+}
+
+
+def map_changes(old: OccupancyGrid, new: OccupancyGrid) -> tuple[dict[str, int], bytes]:
+    """What changed from ``old`` to ``new``: cells newly occupied, newly free, and changed
+    to unknown, counted, and drawn as a colour PNG over the box around both grids (the
+    new map in grey beneath, :data:`CHANGE_RGB` for the changes, first row the highest y).
+
+    Cells outside a grid are unknown to it. Both grids must have one resolution and
+    origins on a common cell lattice (maps of one environment's OctoMaps do).
+
+    Raises
+    ------
+    BadInput
+        The resolutions differ or the origins are not a whole number of cells apart.
+    """
+    if old.resolution != new.resolution:
+        raise BadInput(f"the maps have different resolutions: {old.resolution} and {new.resolution} m")
+    resolution = new.resolution
+    offsets = []
+    for grid in (old, new):
+        cell = np.array(grid.origin[:2]) / resolution
+        if not np.allclose(cell, np.round(cell), atol=1e-6):
+            raise BadInput(f"map origin {grid.origin[:2]} is not on the {resolution} m cell lattice")
+        offsets.append(np.round(cell).astype(np.int64))
+    low = np.minimum(offsets[0], offsets[1])
+    high = np.maximum(offsets[0] + [old.cols, old.rows], offsets[1] + [new.cols, new.rows])
+    _check_pixels(int(high[0] - low[0]), int(high[1] - low[1]))
+    shape = (int(high[1] - low[1]), int(high[0] - low[0]))
+    before, after = np.full(shape, UNKNOWN, np.int8), np.full(shape, UNKNOWN, np.int8)
+    for grid, offset, canvas in ((old, offsets[0], before), (new, offsets[1], after)):
+        col, row = offset - low
+        canvas[row:row + grid.rows, col:col + grid.cols] = grid.cells
+    masks = {
+        "newly_occupied": (after == OCCUPIED) & (before != OCCUPIED),
+        "newly_free": (after == FREE) & (before != FREE),
+        "now_unknown": (after == UNKNOWN) & (before != UNKNOWN),
+    }
+    from PIL import Image
+
+    grey = np.full(shape, UNKNOWN_PIXEL, np.uint8)
+    grey[after == OCCUPIED] = OCCUPIED_PIXEL
+    grey[after == FREE] = FREE_PIXEL
+    rgb = np.repeat((grey // 2 + 100)[:, :, None], 3, axis=2)  # faded: the changes stand out
+    for name, mask in masks.items():
+        rgb[mask] = CHANGE_RGB[name]
+    out = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb[::-1]), mode="RGB").save(out, format="PNG")
+    return {name: int(mask.sum()) for name, mask in masks.items()}, out.getvalue()
+
+
 def to_yaml(grid: OccupancyGrid, image_name: str) -> bytes:
     """The ``map_server`` YAML for the grid's image ``image_name`` (a basename).
 

@@ -19,10 +19,10 @@ from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.mapping.grid import read_map_server, to_pgm
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
-from kb.literals import double, now_literal
+from kb.literals import double, integer, now_literal
 from kb.service.maps import (content_map_id, file_triples, map_header, read_map,
-                     store_file, store_grid_files)
-from kb.mapping.octomap import OT_HEADER, OctoMap, read_octomap
+                             record_from_triples, store_file, store_grid_files)
+from kb.mapping.octomap import OT_HEADER, OctoMap, read_octomap, write_ot
 from kb.robot.description import description_format, document_base_iri
 from kb.robot.srdl import parse_srdl
 from kb.store import Triple
@@ -127,21 +127,142 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
 
 
 def add_octomap_revision(knowledge_base: KnowledgeBase, uid: str, octomap: bytes,
-                         octomap_name: str | None = None) -> dict:
-    """Upload a new OctoMap for environment ``uid`` and make it the current one.
+                         octomap_name: str | None = None, *, author: str | None = None) -> dict:
+    """Upload a whole new OctoMap for environment ``uid`` and make it the current revision.
 
-    Maps made from earlier revisions stay, linked to the revision they came from.
+    Returns :func:`environment_record` of the environment. The revision records the one
+    it replaces (``prov:wasRevisionOf``) and ``author`` (the token's name); the maps of
+    the replaced revision are queued for remaking (:mod:`kb.service.remaking`) and an
+    ``octomap.revised`` event is stored, all in the revision's transaction.
     """
-    environment = URIRef(knowledge_base.iri("environments", uid))
     environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
     decoded = _decode_octomap(knowledge_base, octomap)
-    revision, revision_triples = _octomap_revision(knowledge_base, environment, octomap, octomap_name, decoded)
+    _commit_revision(knowledge_base, uid, octomap, octomap_name, decoded, author=author,
+                     change="upload", changed_voxels=None, based_on=None)
+    return environment_record(knowledge_base, uid)
+
+
+#: How often a merge is redone when another revision became current while it fused.
+_MERGE_ATTEMPTS = 5
+
+
+def merge_octomap_update(knowledge_base: KnowledgeBase, uid: str, update: bytes,
+                         update_name: str | None = None, *, author: str | None = None) -> dict:
+    """Fuse a partial OctoMap into environment ``uid``'s current revision, as octomap fuses
+    measurements (:func:`kb.mapping.fusion.fuse_octomaps`), and make the result, written
+    as ``.ot`` (log-odds kept), the new current revision. Returns the revision's record
+    (:func:`revision_record`).
+
+    Raises
+    ------
+    BadInput
+        The update is not an OctoMap, or its resolution is not the map's
+        (``resolution_mismatch``).
+    Conflict
+        The environment has no OctoMap to merge into (``no_octomap``), or other revisions
+        kept arriving while this one was fused.
+    NotFound
+        No such environment.
+    """
+    from kb.mapping.fusion import fuse_octomaps
+    from kb.service.requests import map_service
+
+    facts = environment_facts(knowledge_base, uid)
+    decoded = _decode_octomap(knowledge_base, update)
+    for _ in range(_MERGE_ATTEMPTS):
+        if facts["octomap"] is None:
+            raise Conflict(f"environment {uid!r} has no OctoMap to merge an update into; upload one "
+                           f"with POST /api/environments/{uid}/octomaps", code="no_octomap")
+        current = read_map(knowledge_base, knowledge_base.uid_of(facts["octomap"], "maps"))
+        fused = fuse_octomaps(map_service(knowledge_base).decoded_octomap(current), decoded)
+        data = write_ot(fused.octomap)
+        revision = _commit_revision(knowledge_base, uid, data, "merged.ot", fused.octomap,
+                                    author=author, change="update",
+                                    changed_voxels=fused.changed_voxels, based_on=facts["octomap"])
+        if revision is not None:
+            return revision_record(knowledge_base, uid, revision)
+        facts = environment_facts(knowledge_base, uid)  # another revision won: fuse into it
+    raise Conflict(f"environment {uid!r} got {_MERGE_ATTEMPTS} other revisions while this update "
+                   "was merged; send it again", code="busy_environment")
+
+
+def _commit_revision(knowledge_base: KnowledgeBase, uid: str, data: bytes, name: str | None,
+                     decoded: OctoMap, *, author: str | None, change: str,
+                     changed_voxels: int | None, based_on: str | None) -> str | None:
+    """Store ``data`` as environment ``uid``'s new current revision, in one transaction
+    with its remaking jobs and its event; ``None`` (nothing stored) when ``based_on`` is
+    given and is no longer the current revision. Returns the revision's IRI."""
+    from kb.service.background import background_work
+    from kb.service.events import event_graphs
+    from kb.service.remaking import remake_job_graphs
+
+    environment = URIRef(knowledge_base.iri("environments", uid))
+    revision, revision_triples = _octomap_revision(knowledge_base, environment, data, name, decoded)
     with knowledge_base.writing:  # read, edit and write the environment graph as one step
+        previous = environment_facts(knowledge_base, uid)["octomap"]
+        if based_on is not None and previous != based_on:
+            return None
+        if previous is not None and previous != str(revision):
+            revision_triples.append((revision, PROV.wasRevisionOf, URIRef(previous)))
+        revision_triples += [(revision, RE.changeKind, Literal(change))]
+        if changed_voxels is not None:
+            revision_triples.append((revision, RE.changedVoxels, integer(changed_voxels)))
+        if author is not None:
+            agent = URIRef(f"{revision}#author")
+            revision_triples += [(revision, PROV.wasAttributedTo, agent), (agent, RDF.type, PROV.Agent),
+                                 (agent, RDFS.label, Literal(author))]
         current = list(knowledge_base.run("graph", graph=environment))
         triples = [t for t in current if not (t[0] == environment and t[1] == RE.currentOctoMap)]
         triples += [(environment, RE.octoMapRevision, revision), (environment, RE.currentOctoMap, revision)]
-        knowledge_base.store.replace_graphs({str(environment): _unique(triples), str(revision): revision_triples})
-    return environment_record(knowledge_base, uid)
+        jobs = {}
+        if previous is not None and previous != str(revision):
+            jobs = remake_job_graphs(
+                knowledge_base, str(environment),
+                read_map(knowledge_base, knowledge_base.uid_of(previous, "maps")),
+                record_from_triples(knowledge_base, knowledge_base.uid_of(str(revision), "maps"),
+                                    revision_triples))
+        graphs = {str(environment): _unique(triples), str(revision): revision_triples, **jobs}
+        payload = {"revision": knowledge_base.uid_of(str(revision), "maps"),
+                   "previous": previous and knowledge_base.uid_of(previous, "maps"),
+                   "change": change, "changed_voxels": changed_voxels, "author": author,
+                   "remaking": len(jobs)}
+        graphs.update(event_graphs(knowledge_base, "octomap.revised", str(environment), payload))
+        knowledge_base.store.replace_graphs(graphs)
+    background_work(knowledge_base).wake()
+    return str(revision)
+
+
+def revision_record(knowledge_base: KnowledgeBase, uid: str, revision: str) -> dict:
+    """One revision of environment ``uid`` as :func:`list_revisions` shows it."""
+    for entry in list_revisions(knowledge_base, uid):
+        if entry["iri"] == revision:
+            return entry
+    raise NotFound(f"environment {uid!r} has no revision {revision!r}")
+
+
+def list_revisions(knowledge_base: KnowledgeBase, uid: str) -> list[dict]:
+    """Every OctoMap revision of environment ``uid``, newest first, with its changes.
+
+    Raises
+    ------
+    NotFound
+        No such environment.
+    """
+    facts = environment_facts(knowledge_base, uid)
+    revisions = []
+    for row in knowledge_base.run("revisions", environment=URIRef(facts["iri"])):
+        revision_id = knowledge_base.uid_of(str(row["revision"]), "maps")
+        revisions.append({
+            "id": revision_id, "iri": str(row["revision"]), "created": str(row["created"]),
+            "current": str(row["revision"]) == facts["octomap"],
+            "revision_of": knowledge_base.uid_of(str(row["previous"]), "maps") if "previous" in row else None,
+            "author": str(row["author"]) if "author" in row else None,
+            "change": str(row["change"]) if "change" in row else "upload",
+            "changed_voxels": int(row["changedVoxels"].toPython()) if "changedVoxels" in row else None,
+            "leaves": int(row["leaves"].toPython()) if "leaves" in row else None,
+            "links": {"self": f"/api/maps/{revision_id}"},
+        })
+    return revisions
 
 
 def _decode_octomap(knowledge_base: KnowledgeBase, data: bytes) -> OctoMap:
@@ -216,18 +337,36 @@ def _facts(row: dict) -> dict:
 
 
 def environment_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
-    """Everything an environment page or ``GET /api/environments/{uid}`` shows."""
+    """Everything an environment page or ``GET /api/environments/{uid}`` shows: its facts,
+    the current OctoMap, every map (each ``current`` or not: a map of an older revision,
+    or an older revision itself, is not), the revisions newest first and the progress of
+    the maps being remade."""
+    from kb.service.remaking import job_progress
+
     facts = environment_facts(knowledge_base, uid)
     maps = []
     for row in knowledge_base.run("environment-maps", environment=URIRef(facts["iri"])):
         map_id = knowledge_base.uid_of(str(row["map"]), "maps")
         if map_id is not None:
-            maps.append(read_map(knowledge_base, map_id).to_json(knowledge_base))
+            record = read_map(knowledge_base, map_id)
+            maps.append(record.to_json(knowledge_base) | {"current": is_current(record, facts)})
     octomap = None
     if facts["octomap"]:
         octomap_id = knowledge_base.uid_of(facts["octomap"], "maps")
         octomap = next((m for m in maps if m["id"] == octomap_id), None)
-    return {**facts, "octomap": octomap, "maps": maps}
+    return {**facts, "octomap": octomap, "maps": maps,
+            "revisions": list_revisions(knowledge_base, uid),
+            "remaking": job_progress(knowledge_base, facts["iri"])}
+
+
+def is_current(record, facts: dict) -> bool:
+    """Whether a map of the environment ``facts`` belongs to its current OctoMap revision
+    (an OctoMap revision: is it; a generated map: is it made from it, and not superseded)."""
+    if record.kind == "octomap":
+        return record.iri == facts["octomap"]
+    if record.kind in ("localization", "navigation"):
+        return facts["octomap"] in record.derived_from and record.superseded_by is None
+    return True
 
 
 def list_environments(knowledge_base: KnowledgeBase) -> list[dict]:

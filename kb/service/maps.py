@@ -46,6 +46,7 @@ MEDIA_TYPES = {
     "ot": "application/octet-stream",
     "owl": "application/rdf+xml",
     "zip": "application/zip",
+    "changes": "image/png",  # a remade map's changes against the map it supersedes
 }
 
 SOFTWARE_AGENT_LABEL = f"roboearth {kb.__version__}"
@@ -172,6 +173,11 @@ _PARAMETERS = {
 }
 
 
+#: A remade map's changes against its predecessor: cells newly occupied, newly free and
+#: changed to unknown (the keys of :data:`kb.mapping.grid.CHANGE_RGB`).
+CHANGE_COUNTS = {"newly_occupied": RE.newlyOccupiedCells, "newly_free": RE.newlyFreeCells,
+                 "now_unknown": RE.nowUnknownCells}
+
 _EXTENT = (RE.minX, RE.minY, RE.minZ, RE.maxX, RE.maxY, RE.maxZ)
 
 
@@ -188,6 +194,9 @@ class MapRecord:
     robots: list[str]
     derived_from: list[str]
     created: str | None
+    superseded_by: str | None = None
+    supersedes: str | None = None
+    changes: dict | None = None
 
     def to_json(self, knowledge_base: KnowledgeBase, *, generated: bool | None = None) -> dict:
         links = {"self": f"/api/maps/{self.id}"}
@@ -202,6 +211,10 @@ class MapRecord:
             "files": {role: stored.to_json() for role, stored in self.files.items()},
             "links": links,
         }
+        body["superseded_by"] = self.superseded_by and knowledge_base.uid_of(self.superseded_by, "maps")
+        body["supersedes"] = self.supersedes and knowledge_base.uid_of(self.supersedes, "maps")
+        if self.changes is not None:
+            body["changes"] = self.changes
         if generated is not None:
             body["generated"] = generated
         return body
@@ -219,6 +232,12 @@ def read_map(knowledge_base: KnowledgeBase, map_id: str) -> MapRecord:
     triples = knowledge_base.run("graph", graph=iri)
     if not triples:
         raise NotFound(f"no map {map_id!r}")
+    return record_from_triples(knowledge_base, map_id, triples)
+
+
+def record_from_triples(knowledge_base: KnowledgeBase, map_id: str, triples: list[Triple]) -> MapRecord:
+    """The map ``map_id`` as the triples of its graph describe it."""
+    iri = URIRef(knowledge_base.iri("maps", map_id))
     about: dict[URIRef, dict] = {}
     for subject, predicate, obj in triples:
         about.setdefault(subject, {}).setdefault(predicate, []).append(obj)
@@ -240,12 +259,18 @@ def read_map(knowledge_base: KnowledgeBase, map_id: str) -> MapRecord:
         parameters["extent"] = {"min": [float(box[c][0]) for c in _EXTENT[:3]],
                                 "max": [float(box[c][0]) for c in _EXTENT[3:]]}
     created = own.get(PROV.generatedAtTime)
+    changes = None
+    if all(predicate in own for predicate in CHANGE_COUNTS.values()):
+        changes = {name: int(own[predicate][0].toPython()) for name, predicate in CHANGE_COUNTS.items()}
     return MapRecord(
         id=map_id, iri=str(iri), kind=kind, environment=str(own.get(RE.forEnvironment, [""])[0]),
         parameters=parameters, files=files,
         robots=sorted(str(robot) for robot in own.get(RE.servedRobot, [])),
         derived_from=sorted(str(source) for source in own.get(PROV.wasDerivedFrom, [])),
-        created=str(created[0]) if created else None)
+        created=str(created[0]) if created else None,
+        superseded_by=str(own[RE.supersededBy][0]) if RE.supersededBy in own else None,
+        supersedes=str(own[RE.supersedes][0]) if RE.supersedes in own else None,
+        changes=changes)
 
 
 def map_file(knowledge_base: KnowledgeBase, record: MapRecord, role: str) -> tuple[bytes, StoredFile]:

@@ -26,7 +26,7 @@ from rdflib.namespace import PROV, RDF
 
 from kb.service.environments import environment_facts
 from kb.errors import BadInput, Conflict
-from kb.mapping.grid import band_layers, layer_index, project_layers
+from kb.mapping.grid import OccupancyGrid, band_layers, layer_index, project_layers
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, integer, now_literal
@@ -34,6 +34,7 @@ from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, 
                              store_grid_files)
 from kb.mapping.octomap import OctoMap, read_octomap
 from kb.robot.description import RobotInfo, robot_info
+from kb.store import Triple
 from kb.service.robots import load_robot_model, register_robot, robot_exists, stored_robot_info
 from kb.vocab import RE
 
@@ -95,7 +96,7 @@ class MapRequest:
 
 
 @dataclass(frozen=True)
-class _Planned:
+class Planned:
     kind: str
     map_id: str
     first_layer: int
@@ -237,7 +238,7 @@ class MapService:
         model = load_robot_model(self.kb, robot)
         return robot_info(model, laser=request.laser, joint_positions=dict(request.joint_positions))
 
-    def plan(self, facts: dict, octomap_record: MapRecord, info: RobotInfo) -> list[_Planned]:
+    def plan(self, facts: dict, octomap_record: MapRecord, info: RobotInfo) -> list[Planned]:
         """The maps this robot needs, as voxel layers of the environment's OctoMap."""
         resolution = float(octomap_record.parameters["resolution"])
         threshold = self.kb.settings.occupancy_threshold
@@ -249,12 +250,12 @@ class MapService:
             raise BadInput(f"robot's body from {bottom:.3f} m to {top:.3f} m leaves no band to project "
                            f"(ground clearance {self.kb.settings.ground_clearance} m)", code="empty_band")
         first, last = band_layers(bottom, top, resolution)
-        sha = octomap_record.files[_octomap_role(octomap_record)].sha256
+        sha = octomap_record.files[octomap_role(octomap_record)].sha256
         environment = facts["iri"]
         return [
-            _Planned("localization", generated_map_id(environment, sha, "localization", laser_layer,
+            Planned("localization", generated_map_id(environment, sha, "localization", laser_layer,
                                                       laser_layer, threshold), laser_layer, laser_layer),
-            _Planned("navigation", generated_map_id(environment, sha, "navigation", first, last, threshold),
+            Planned("navigation", generated_map_id(environment, sha, "navigation", first, last, threshold),
                      first, last),
         ]
 
@@ -267,7 +268,7 @@ class MapService:
                            threshold=double(self.kb.settings.occupancy_threshold))
         return sorted(self.kb.uid_of(str(row["map"]), "maps") for row in rows)
 
-    def _reuse_or_make(self, planned: _Planned, facts: dict, octomap_record: MapRecord,
+    def _reuse_or_make(self, planned: Planned, facts: dict, octomap_record: MapRecord,
                        robot_iri: str) -> tuple[MapRecord, bool]:
         with self._lock_for(planned.map_id):
             found = self.find_suitable(octomap_record.iri, planned.kind, planned.first_layer, planned.last_layer)
@@ -283,8 +284,15 @@ class MapService:
     def _lock_for(self, map_id: str) -> threading.Lock:
         return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]
 
-    def _make(self, planned: _Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
-        octomap = self._octomap(octomap_record)
+    def _make(self, planned: Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
+        self.kb.store.replace_graph(self.kb.iri("maps", planned.map_id),
+                                    self.map_graph(planned, facts, octomap_record, [robot_iri])[0])
+
+    def map_graph(self, planned: Planned, facts: dict, octomap_record: MapRecord,
+                  robots: list[str]) -> tuple[list[Triple], OccupancyGrid]:
+        """Make the map ``planned`` for ``robots`` (IRIs): its files are stored as blobs,
+        and its graph's triples are returned, with the grid, for the caller to commit."""
+        octomap = self.decoded_octomap(octomap_record)
         threshold = self.kb.settings.occupancy_threshold
         grid = project_layers(octomap, planned.first_layer, planned.last_layer, threshold)
         iri = URIRef(self.kb.iri("maps", planned.map_id))
@@ -296,8 +304,6 @@ class MapService:
         files = store_grid_files(self.kb, planned.map_id, grid)
         triples = map_header(self.kb, planned.map_id, planned.kind, facts["iri"]) + [
             (iri, PROV.wasDerivedFrom, URIRef(octomap_record.iri)),
-            (iri, PROV.wasDerivedFrom, URIRef(robot_iri)),
-            (iri, RE.servedRobot, URIRef(robot_iri)),
             (iri, RE.minLayer, integer(planned.first_layer)),
             (iri, RE.maxLayer, integer(planned.last_layer)),
             (iri, RE.minHeight, double(planned.first_layer * resolution)),
@@ -309,17 +315,20 @@ class MapService:
             (activity, RDF.type, PROV.Activity),
             (activity, RDF.type, RE.MapRequest),
             (activity, PROV.used, URIRef(octomap_record.iri)),
-            (activity, PROV.used, URIRef(robot_iri)),
             (activity, PROV.wasAssociatedWith, agent),
             (activity, PROV.endedAtTime, now_literal()),
         ] + agent_triples + files
+        for robot_iri in robots:
+            triples += [(iri, PROV.wasDerivedFrom, URIRef(robot_iri)),
+                        (iri, RE.servedRobot, URIRef(robot_iri)),
+                        (activity, PROV.used, URIRef(robot_iri))]
         if planned.kind == "navigation":
             triples.append((iri, RE.groundClearance, double(self.kb.settings.ground_clearance)))
-        self.kb.store.replace_graph(str(iri), triples)
+        return triples, grid
 
-    def _octomap(self, record: MapRecord) -> OctoMap:
+    def decoded_octomap(self, record: MapRecord) -> OctoMap:
         """The decoded OctoMap of a revision (the last few are kept decoded)."""
-        sha = record.files[_octomap_role(record)].sha256
+        sha = record.files[octomap_role(record)].sha256
         with self._octomaps_lock:
             if sha in self._octomaps:
                 self._octomaps.move_to_end(sha)
@@ -332,7 +341,8 @@ class MapService:
         return octomap
 
 
-def _octomap_role(record: MapRecord) -> str:
+def octomap_role(record: MapRecord) -> str:
+    """The file role of a revision's OctoMap: ``ot`` or ``bt``."""
     return "ot" if "ot" in record.files else "bt"
 
 
