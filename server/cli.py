@@ -53,6 +53,23 @@ def serve(data_dir: str | None, host: str, port: int, demo: bool) -> None:
     run_simple(host, port, app, threaded=True)
 
 
+@main.command()
+@click.option("--server", "server_url", required=True, help="The service's URL, e.g. http://host:5000.")
+@click.option("--environment", required=True, help="The environment's uid.")
+@click.option("-o", "--output", "folder", required=True, type=click.Path(file_okay=False),
+              help="Folder that holds the local map files.")
+@click.option("--robot", help="Keep only the maps that served this robot (a uid).")
+@click.option("--max-events", type=int, help="Stop after this many events (default: never).")
+def watch(server_url: str, environment: str, folder: str, robot: str | None, max_events: int | None) -> None:
+    """Keep local map files current: follow the environment's events, print each change."""
+    from pathlib import Path
+
+    from server.watch import Watcher
+
+    Watcher(server_url, environment, Path(folder), robot=robot,
+            say=lambda line: click.echo(line)).run(max_events)
+
+
 @main.group()
 def token() -> None:
     """Write tokens: robots and people send one as 'Authorization: Bearer TOKEN'."""

@@ -202,6 +202,8 @@ def _commit_revision(knowledge_base: KnowledgeBase, uid: str, data: bytes, name:
         previous = environment_facts(knowledge_base, uid)["octomap"]
         if based_on is not None and previous != based_on:
             return None
+        if previous == str(revision):
+            return previous  # the same bytes as the current revision: nothing changes
         if previous is not None and previous != str(revision):
             revision_triples.append((revision, PROV.wasRevisionOf, URIRef(previous)))
         revision_triples += [(revision, RE.changeKind, Literal(change))]

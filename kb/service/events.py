@@ -109,6 +109,10 @@ def drop_expired_events(knowledge_base: KnowledgeBase) -> int:
     return len(rows)
 
 
+#: Seconds of quiet after which a stream sends a comment line.
+_HEARTBEAT = 2.0
+
+
 class StreamSlots:
     """The event streams one process holds open, at most ``sse_max_clients`` (a
     ``component`` of the knowledge base), so streams never take every server thread."""
@@ -126,7 +130,8 @@ class StreamSlots:
 def event_stream(knowledge_base: KnowledgeBase, after: str | None, environment: str | None) -> Iterator[str]:
     """Server-Sent Events text: every event after id ``after`` (from now on when
     ``None``), then each new one as it is stored, polled every ``event_poll_interval``
-    seconds; a comment every 15 s keeps proxies from closing the stream, which ends after
+    seconds; a comment every 2 s keeps proxies from closing the stream (and finds a
+    client that left, whose slot then comes back), which ends after
     ``sse_max_seconds`` (a client reconnects with ``Last-Event-ID``). Holds a stream slot
     (:class:`StreamSlots`) until it ends or is closed.
 
@@ -176,7 +181,7 @@ def _stream(knowledge_base: KnowledgeBase, slots: StreamSlots, after: str | None
             if batch:
                 quiet_since = time.monotonic()
                 continue
-            if time.monotonic() - quiet_since > 15:
+            if time.monotonic() - quiet_since > _HEARTBEAT:
                 quiet_since = time.monotonic()
                 yield ": still here\n\n"
             time.sleep(settings.event_poll_interval)
