@@ -139,7 +139,7 @@ def _prune(tree) -> None:
     inner: dict[int, list] = {}
     gc.disable()
     try:
-        for node in tree.begin_tree():
+        for node in tree.begin_tree(tree.getTreeDepth() - 1):  # voxels are never inner
             if node.getDepth() < tree.getTreeDepth():
                 inner.setdefault(node.getDepth(), []).append(np.array(node.getCoordinate()))
     finally:

@@ -269,9 +269,9 @@ def _stream_opens(server) -> bool:
 
 
 def test_a_sigkill_during_a_merge_leaves_the_old_revision_current(data, token):
-    campus = shared_file("octomaps/fr_campus.bt").read_bytes()
+    campus = shared_file("octomaps/fr_078_tidyup.bt").read_bytes()
     decoded = read_octomap(campus)
-    rows = np.random.default_rng(3).choice(decoded.leaf_count, decoded.leaf_count // 10, replace=False)
+    rows = np.random.default_rng(3).choice(decoded.leaf_count, decoded.leaf_count // 2, replace=False)
     flipped = OctoMap(decoded.resolution, "OcTree", decoded.origin[rows], decoded.size[rows], -decoded.log_odds[rows])
     update = write_bt(flipped)
     server = ServiceServer(data, env=FAST).start()
@@ -284,7 +284,7 @@ def test_a_sigkill_during_a_merge_leaves_the_old_revision_current(data, token):
         connection.sendall((f"POST /api/environments/campus/octomap-updates HTTP/1.1\r\nHost: x\r\n"
                             f"Content-Type: {content_type}\r\nAuthorization: Bearer {token}\r\n"
                             f"Content-Length: {len(payload)}\r\n\r\n").encode() + payload)
-        time.sleep(1.0)  # the upload is read and the fusion is under way (it takes seconds here)
+        time.sleep(0.4)  # the upload is read and the merge is under way (it takes seconds)
         connection.setblocking(False)
         with pytest.raises(BlockingIOError):
             connection.recv(1)  # no answer yet: the merge had not finished

@@ -31,33 +31,8 @@ def tidyup():
     return path, read_octomap(path.read_bytes())
 
 
-def _parts(octomap: OctoMap, count: int) -> list[tuple]:
-    # Split along x into slabs, so each part is a region a robot could have seen.
-    order = np.argsort(octomap.origin[:, 0], kind="stable")
-    return [(octomap.origin[p], octomap.size[p], octomap.log_odds[p])
-            for p in np.array_split(order, count)]
-
-
-def test_split_parts_fused_into_an_empty_tree_equal_octomaps_fusion(tidyup):
-    path, octomap = tidyup
-    parts = _parts(octomap, 3)
-    fused = _empty(octomap.resolution)
-    for part in parts:
-        fused = fuse_log_odds(fused, *part).octomap
-    assert_same_leaves(fused, reference_fusion(octomap.resolution, parts).sorted())
-    # The file's tree is not fully pruned; fusing prunes it, the voxels stay the same.
-    assert fused.leaf_count < octomap.leaf_count
-
-
-def test_split_parts_fused_into_the_original_equal_octomaps_fusion(tidyup):
-    path, octomap = tidyup
-    parts = _parts(octomap, 2)
-    fused = octomap
-    for part in parts:
-        result = fuse_log_odds(fused, *part)
-        fused = result.octomap
-        assert result.changed_voxels == 0  # every leaf is at its clamping bound already
-    assert_same_leaves(fused, reference_fusion(octomap.resolution, parts, start=path).sorted())
+# Split parts of fr_078_tidyup fused back into an empty tree and into the original, over
+# HTTP: tests/test_changing_world_e2e.py.
 
 
 def test_a_shifted_copy_fused_equals_octomaps_fusion(tidyup):
