@@ -212,12 +212,19 @@ class KnowledgeBase:
             return self._query_workers
 
     def close(self) -> None:
-        """End the query workers, then release the store. Closing twice does nothing."""
+        """End the components' threads (any with a ``close``) and the query workers, then
+        release the store. Closing twice does nothing."""
         with self._query_workers_lock:
             if self._closed:
                 return
             self._closed = True
             workers, self._query_workers = self._query_workers, None
+        with self._components_lock:
+            components = list(self._components.values())
+        for component in components:  # their threads first: they use the store
+            stop = getattr(component, "close", None)
+            if stop is not None:
+                stop()
         if workers is not None:
             workers.close()
         self.store.close()

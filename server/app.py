@@ -54,9 +54,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         # Remaking maps, webhook deliveries and expiry run in this process's threads
         # (ROBOEARTH_BACKGROUND_WORKERS=0 for none); they take their work from the store.
         # A ready knowledge base (a test's) starts them itself when it wants them.
-        work = background_work(knowledge_base)
-        work.start()
-        atexit.register(work.stop)  # runs before close: atexit calls in reverse order
+        background_work(knowledge_base).start()  # knowledge_base.close() stops them
 
     from server.api import api
     from server.sparql import sparql

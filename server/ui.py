@@ -8,7 +8,7 @@ from rdflib.namespace import RDFS
 
 from kb.service.environments import environment_record, list_environments
 from kb.errors import BadInput, RoboEarthError
-from kb.mapping.grid import difference_png, read_map_server
+from kb.mapping.grid import CHANGE_RGB, difference_png, read_map_server
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, robot_record
 from kb.service.requests import MapRequest, map_service
@@ -24,6 +24,17 @@ def measure(value):
     if isinstance(value, float):
         return f"{value:.4f}".rstrip("0").rstrip(".") if value == value else "NaN"
     return "" if value is None else value
+
+
+#: What each change colour means, for every legend (the colours are CHANGE_RGB's).
+CHANGE_LABELS = {"newly_occupied": "newly occupied", "newly_free": "newly free",
+                 "now_unknown": "changed to unknown"}
+
+
+@ui.app_template_global()
+def change_legend() -> list[tuple[str, str, str]]:
+    """(name, label, CSS colour) of each kind of change, in the PNGs' colours."""
+    return [(name, CHANGE_LABELS[name], "#%02x%02x%02x" % rgb) for name, rgb in CHANGE_RGB.items()]
 
 
 @ui.get("/")

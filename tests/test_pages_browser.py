@@ -130,6 +130,48 @@ def test_the_validation_page_reports_on_a_broken_file(demo_server, page, tmp_pat
     assert page.console_errors == []
 
 
+def test_the_environment_page_changes_live_when_a_revision_arrives(demo_server, page):
+    import json
+
+    import numpy as np
+
+    from kb.mapping.octomap import octomap_from_voxels, write_bt
+    from kb.service.demo import hospital_room_voxels
+    from tests.service_client import cli
+
+    token = cli("token", "create", "browser-test", "--data", str(demo_server.data)).strip()
+    status, _ = demo_server.json("POST", "/api/map-requests",
+                                 {"environment": "demo-hospital-room", "robot": "demo-rover"})
+    assert status == 200
+    visit(page, demo_server.url + "/environments/demo-hospital-room")
+    occupied, free, corner = hospital_room_voxels()
+    box = np.zeros_like(occupied)
+    box[70:80, 50:60, 2:12] = True
+    update = write_bt(octomap_from_voxels(box, np.zeros_like(box), 0.05, corner))
+    status, revision = demo_server.upload("/api/environments/demo-hospital-room/octomap-updates", {},
+                                          {"octomap": ("box.bt", update)}, token)
+    assert status == 201, revision
+    page.wait_for_selector("#live-events li.octomap-revised", timeout=15000)
+    assert revision["id"][:12] in page.inner_text("#live-events")
+    page.wait_for_selector("#live-events li.map-generated", timeout=30000)
+    page.wait_for_function("document.getElementById('remaking').textContent.includes('done 2')",
+                           timeout=30000)
+    page.wait_for_function(f"document.getElementById('octomap').textContent.includes('{revision['id'][:12]}')",
+                           timeout=15000)
+    page.wait_for_function("document.querySelectorAll('#revisions tr').length === 3", timeout=15000)
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SCREENSHOTS / "environment-live.png"), full_page=True)
+    assert page.console_errors == []
+    # The new map's page shows its changes with the legend's three colours.
+    record = json.loads(demo_server.get("/api/environments/demo-hospital-room"))
+    remade = next(m for m in record["maps"] if m.get("changes") and m["kind"] == "localization")
+    visit(page, demo_server.url + f"/maps/{remade['id']}", "map-changes")
+    assert page.eval_on_selector("#changes", "image => image.complete && image.naturalWidth") > 0
+    assert page.locator(".changes-legend span").count() == 3
+    visit(page, demo_server.url + f"/maps/{remade['supersedes']}")
+    assert page.locator("#superseded").count() == 1
+
+
 def teardown_module(module):
     # Keep the folder small: only the latest run's screenshots.
     if SCREENSHOTS.exists() and not any(SCREENSHOTS.iterdir()):

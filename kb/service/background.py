@@ -49,10 +49,13 @@ class BackgroundWork:
         self._wake.set()
 
     def stop(self, timeout: float = 10.0) -> None:
+        """End the threads (the knowledge base's ``close`` calls this first)."""
         self._stop.set()
         self._wake.set()
         for thread in self._threads:
             thread.join(timeout)
+
+    close = stop
 
     def _loop(self, once) -> None:
         while not self._stop.is_set():
