@@ -28,7 +28,7 @@ import numpy as np
 from kb.compiled import kernel
 from kb.errors import BadInput
 from kb.mapping.octomap import (FREE_LOG_ODDS, KEY_OFFSET, OCCUPIED_LOG_ODDS, TREE_DEPTH,
-                                OctoMap, _unmorton)
+                                OctoMap)
 
 #: octomap's default clamping bounds (``OccupancyOcTreeBase``'s constructor: probabilities
 #: 0.1192 and 0.971), as float32 log-odds. A ``.bt``/``.ot`` file does not store them.
@@ -103,9 +103,13 @@ def fuse_log_odds(tree: OctoMap, origin: np.ndarray, size: np.ndarray | None,
         (a voxel may be updated once per call), a NaN update, or clamping bounds in the
         wrong order.
     """
-    origin = np.asarray(origin, dtype=np.int64).reshape(-1, 3) if np.size(origin) else np.zeros((0, 3), np.int64)
+    origin = np.asarray(origin).reshape(-1, 3) if np.size(origin) else np.zeros((0, 3), np.int64)
+    if origin.dtype.kind not in "iu":
+        raise BadInput(f"origin must hold integer voxel indices, got {origin.dtype}")
     n = origin.shape[0]
-    size = np.ones(n, np.int64) if size is None else np.asarray(size, dtype=np.int64).reshape(-1)
+    size = np.ones(n, np.int64) if size is None else np.asarray(size).reshape(-1)
+    if size.dtype.kind not in "iu":
+        raise BadInput(f"size must hold integer voxel counts, got {size.dtype}")
     values = np.asarray(log_odds, dtype=np.float32).reshape(-1)
     if size.shape != (n,) or values.shape != (n,):
         raise BadInput(f"origin has {n} rows but size has {size.shape[0]} and log_odds "
@@ -120,9 +124,8 @@ def fuse_log_odds(tree: OctoMap, origin: np.ndarray, size: np.ndarray | None,
     out_lo, out_level, out_values, count, changed = _overlay(*stored, *updates, low, high)
     out_lo, out_level, out_values = out_lo[:count], out_level[:count], out_values[:count]
     kept = _prune(out_lo, out_level, out_values)
-    key = _unmorton(out_lo[:kept])
-    leaves = OctoMap(tree.resolution, "OcTree", key - KEY_OFFSET,
-                     (np.int64(1) << out_level[:kept]), out_values[:kept])
+    leaf_origin, leaf_size = _leaf_cubes(out_lo[:kept], out_level[:kept])
+    leaves = OctoMap(tree.resolution, "OcTree", leaf_origin, leaf_size, out_values[:kept])
     return Fused(leaves, int(changed))
 
 
@@ -130,62 +133,88 @@ def _intervals(origin: np.ndarray, size: np.ndarray, values: np.ndarray,
                what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each cube as a Morton interval ``[lo, hi)`` with its level (log2 of its edge) and
     value, sorted by ``lo``; misaligned, out-of-range and overlapping cubes are refused."""
-    origin = np.ascontiguousarray(origin, dtype=np.int64).reshape(-1, 3)
-    size = np.ascontiguousarray(size, dtype=np.int64).reshape(-1)
+    origin = np.ascontiguousarray(origin).reshape(-1, 3)
+    size = np.ascontiguousarray(size).reshape(-1)
     values = np.ascontiguousarray(values, dtype=np.float32).reshape(-1)
-    lo, level, bad = _cubes(origin, size)
-    if bad >= 0:
-        raise BadInput(f"{what}: the cube at voxel {tuple(int(v) for v in origin[bad])} with "
-                       f"edge {int(size[bad])} is not an aligned power-of-two cube inside the "
-                       "tree's key range [-32768, 32768)", code="bad_octomap")
-    if lo.size > 1 and (lo[1:] < lo[:-1]).any():  # a decoded tree is in order already
+    lo, hi, level, status, row = _cubes(origin, size)
+    if status == _UNSORTED:  # a decoded tree is in order already; an update may not be
         order = np.argsort(lo, kind="stable")
-        lo, level, values = lo[order], level[order], values[order]
-    hi = lo + (np.int64(1) << (3 * level))
-    if lo.size > 1 and (lo[1:] < hi[:-1]).any():
-        raise BadInput(f"{what} has cubes that overlap", code="overlapping_leaves")
+        lo, hi, level, values = lo[order], hi[order], level[order], values[order]
+        status, row = _check_disjoint(lo, hi)
+        row = int(order[row]) if status else row
+    if status == _BAD_CUBE:
+        raise BadInput(f"{what}: the cube at voxel {tuple(int(v) for v in origin[row])} with "
+                       f"edge {int(size[row])} is not an aligned power-of-two cube inside the "
+                       "tree's key range [-32768, 32768)", code="bad_octomap")
+    if status == _OVERLAP:
+        raise BadInput(f"{what} has cubes that overlap (at voxel "
+                       f"{tuple(int(v) for v in origin[row])})", code="overlapping_leaves")
     return lo, hi, level, values
+
+
+_CUBES_OK, _BAD_CUBE, _UNSORTED, _OVERLAP = 0, 1, 2, 3
 
 
 @kernel
 def _cubes(origin, size):
-    """Morton code of each cube's lower corner and its level; the first bad cube's row
-    (misaligned, not a power of two, outside the key range), or -1."""
+    """Morton interval and level of each cube; ``(lo, hi, level, status, row)`` where
+    status says whether all are good, sorted and disjoint, or which row is not."""
     n = size.shape[0]
     lo = np.empty(n, np.int64)
+    hi = np.empty(n, np.int64)
     level = np.empty(n, np.int64)
+    status = _CUBES_OK
     for row in range(n):
-        edge = size[row]
+        edge = np.int64(size[row])
         if edge < 1 or edge > (1 << TREE_DEPTH) or (edge & (edge - 1)) != 0:
-            return lo, level, row
+            return lo, hi, level, _BAD_CUBE, row
         code = np.int64(0)
         for axis in range(3):
-            key = origin[row, axis] + KEY_OFFSET
+            key = np.int64(origin[row, axis]) + KEY_OFFSET
             if key < 0 or key + edge > (1 << TREE_DEPTH) or key % edge != 0:
-                return lo, level, row
-            for bit in range(TREE_DEPTH):
-                code |= ((key >> bit) & 1) << (3 * bit + axis)
-        lo[row] = code
+                return lo, hi, level, _BAD_CUBE, row
+            # Spread the 16 key bits to every third bit (x lowest): octomap's child order.
+            key = (key | (key << 16)) & 0x0000FF0000FF
+            key = (key | (key << 8)) & 0x00F00F00F00F
+            key = (key | (key << 4)) & 0x0C30C30C30C3
+            key = (key | (key << 2)) & 0x249249249249
+            code |= key << axis
         cube_level = 0
         while (np.int64(1) << cube_level) < edge:
             cube_level += 1
+        lo[row] = code
+        hi[row] = code + (np.int64(1) << (3 * cube_level))
         level[row] = cube_level
-    return lo, level, -1
+        if status == _CUBES_OK and row > 0:
+            if code < lo[row - 1]:
+                status = _UNSORTED
+            elif code < hi[row - 1]:
+                return lo, hi, level, _OVERLAP, row
+    return lo, hi, level, status, 0
+
+
+@kernel
+def _check_disjoint(lo, hi):
+    for row in range(1, lo.shape[0]):
+        if lo[row] < hi[row - 1]:
+            return _OVERLAP, row
+    return _CUBES_OK, 0
 
 
 @kernel
 def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
-    """Walk the key space from the root, splitting a region while both trees have leaves
-    in it and either has more than one or one larger than it... (see below); returns
-    ``(lo, level, log_odds, regions, changed voxels)``, the first ``regions`` entries of
-    the arrays being the fused leaves in Morton order.
+    """The fused leaves, in Morton order: ``(lo, level, log_odds, count, changed voxels)``,
+    the first ``count`` entries of the arrays being the leaves.
 
-    A region one leaf of each tree covers gets the fused log-odds; in a region only one
-    tree reaches, the map's leaves stay as they are and the update's are fused into
-    voxels the map does not know. A region's leaves are found by binary search within
-    its parent's, so the walk costs the paths down to the updates, not the whole map.
+    One sweep along the Morton curve copies runs of the map's leaves that no update
+    touches and fuses runs of updates the map does not know (into log-odds 0). Where a
+    map leaf and an update overlap, the larger of the two is a region walked down from
+    (a stack of sub-regions, each one's leaves found by binary search within its
+    parent's) until one leaf of each tree covers a sub-region, which gets the fused
+    log-odds, or only one tree reaches it. The cost follows the updates, not the map.
     """
-    capacity = s_lo.shape[0] + 8 * u_lo.shape[0] + 8
+    n_s, n_u = s_lo.shape[0], u_lo.shape[0]
+    capacity = n_s + 8 * n_u + 8
     out_lo = np.empty(capacity, np.int64)
     out_level = np.empty(capacity, np.int64)
     out_val = np.empty(capacity, np.float32)
@@ -193,99 +222,178 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
     region = np.empty(stack, np.int64)
     level = np.empty(stack, np.int64)
     bounds = np.empty((stack, 4), np.int64)  # the parent's ranges of s and u leaves
-    region[0] = 0
-    level[0] = TREE_DEPTH
-    bounds[0, 0] = 0
-    bounds[0, 1] = s_lo.shape[0]
-    bounds[0, 2] = 0
-    bounds[0, 3] = u_lo.shape[0]
-    top = 1
+    end_of_keys = np.int64(1) << 48
     emitted = 0
     changed = 0
-    while top > 0:
-        top -= 1
-        a = region[top]
-        lvl = level[top]
-        b = a + (np.int64(1) << (3 * lvl))
-        ps0, ps1, pu0, pu1 = bounds[top, 0], bounds[top, 1], bounds[top, 2], bounds[top, 3]
-        s0 = ps0 + np.searchsorted(s_hi[ps0:ps1], a, side="right")
-        s1 = ps0 + np.searchsorted(s_lo[ps0:ps1], b, side="left")
-        u0 = pu0 + np.searchsorted(u_hi[pu0:pu1], a, side="right")
-        u1 = pu0 + np.searchsorted(u_lo[pu0:pu1], b, side="left")
-        if u1 <= u0 or s1 <= s0:
-            # One tree only. Aligned cubes nest, so a leaf larger than the region holds
-            # it all, and only the region is emitted.
-            only_map = u1 <= u0
-            first, last = (s0, s1) if only_map else (u0, u1)
-            if emitted + (last - first) > capacity:
-                capacity = 2 * capacity + (last - first)
-                grown_lo = np.empty(capacity, out_lo.dtype)
+    i = 0
+    j = 0
+    while i < n_s or j < n_u:
+        next_update = u_lo[j] if j < n_u else end_of_keys
+        next_stored = s_lo[i] if i < n_s else end_of_keys
+        if i < n_s and s_hi[i] <= next_update:
+            # The map's leaves before the next update: as they are.
+            k = i + np.searchsorted(s_hi[i:], next_update, side="right")
+            if emitted + (k - i) > capacity:
+                capacity = 2 * capacity + (k - i)
+                grown_lo = np.empty(capacity, np.int64)
                 grown_lo[:emitted] = out_lo[:emitted]
                 out_lo = grown_lo
-                grown_level = np.empty(capacity, out_level.dtype)
+                grown_level = np.empty(capacity, np.int64)
                 grown_level[:emitted] = out_level[:emitted]
                 out_level = grown_level
-                grown_val = np.empty(capacity, out_val.dtype)
+                grown_val = np.empty(capacity, np.float32)
                 grown_val[:emitted] = out_val[:emitted]
                 out_val = grown_val
-            for i in range(first, last):
-                if only_map:
-                    cube_lo, cube_level, value = s_lo[i], s_level[i], s_val[i]
-                else:
-                    cube_lo, cube_level = u_lo[i], u_level[i]
-                    value = np.float32(0.0) + u_val[i]  # a new node's log-odds is 0
-                    # updateNodeLogOdds's clamping (written twice: numba cannot call
-                    # a kernel's wrapper)
-                    value = low if value < low else (high if value > high else value)
-                if cube_level > lvl:
-                    cube_lo, cube_level = a, lvl
-                if not only_map:
-                    changed += np.int64(1) << (3 * cube_level)
-                out_lo[emitted] = cube_lo
-                out_level[emitted] = cube_level
+            out_lo[emitted:emitted + k - i] = s_lo[i:k]
+            out_level[emitted:emitted + k - i] = s_level[i:k]
+            out_val[emitted:emitted + k - i] = s_val[i:k]
+            emitted += k - i
+            i = k
+            continue
+        if j < n_u and u_hi[j] <= next_stored:
+            # Updates before the next map leaf: voxels the map does not know.
+            k = j + np.searchsorted(u_hi[j:], next_stored, side="right")
+            if emitted + (k - j) > capacity:
+                capacity = 2 * capacity + (k - j)
+                grown_lo = np.empty(capacity, np.int64)
+                grown_lo[:emitted] = out_lo[:emitted]
+                out_lo = grown_lo
+                grown_level = np.empty(capacity, np.int64)
+                grown_level[:emitted] = out_level[:emitted]
+                out_level = grown_level
+                grown_val = np.empty(capacity, np.float32)
+                grown_val[:emitted] = out_val[:emitted]
+                out_val = grown_val
+            for m in range(j, k):
+                value = np.float32(0.0) + u_val[m]  # a new node's log-odds is 0
+                value = low if value < low else (high if value > high else value)
+                out_lo[emitted] = u_lo[m]
+                out_level[emitted] = u_level[m]
                 out_val[emitted] = value
                 emitted += 1
+                changed += np.int64(1) << (3 * u_level[m])
+            j = k
             continue
-        s_whole = s1 - s0 == 1 and s_lo[s0] <= a and s_hi[s0] >= b
-        u_whole = u1 - u0 == 1 and u_lo[u0] <= a and u_hi[u0] >= b
-        if s_whole and u_whole:
-            # octomap's updateNode on a known voxel: no change at the bound the update
-            # pushes towards (its early abort), else a float32 add and clamping
-            # (updateNodeLogOdds).
-            update, stored = u_val[u0], s_val[s0]
-            if (update >= 0 and stored >= high) or (update <= 0 and stored <= low):
-                value = stored
-            else:
-                value = stored + update
-                value = low if value < low else (high if value > high else value)
-            if value != stored:
-                changed += np.int64(1) << (3 * lvl)
-            if emitted == capacity:
-                capacity = 2 * capacity
-                grown_lo = np.empty(capacity, out_lo.dtype)
-                grown_lo[:emitted] = out_lo[:emitted]
-                out_lo = grown_lo
-                grown_level = np.empty(capacity, out_level.dtype)
-                grown_level[:emitted] = out_level[:emitted]
-                out_level = grown_level
-                grown_val = np.empty(capacity, out_val.dtype)
-                grown_val[:emitted] = out_val[:emitted]
-                out_val = grown_val
-            out_lo[emitted] = a
-            out_level[emitted] = lvl
-            out_val[emitted] = value
-            emitted += 1
-            continue
-        child = np.int64(1) << (3 * (lvl - 1))
-        for i in range(7, -1, -1):  # child 0 popped first: Morton order out
-            region[top] = a + i * child
-            level[top] = lvl - 1
-            bounds[top, 0] = s0
-            bounds[top, 1] = s1
-            bounds[top, 2] = u0
-            bounds[top, 3] = u1
-            top += 1
+        # A map leaf and an update overlap: walk the larger one's cube.
+        if s_level[i] >= u_level[j]:
+            start, start_level = s_lo[i], s_level[i]
+        else:
+            start, start_level = u_lo[j], u_level[j]
+        stop = start + (np.int64(1) << (3 * start_level))
+        s_end = i + np.searchsorted(s_lo[i:], stop, side="left")
+        u_end = j + np.searchsorted(u_lo[j:], stop, side="left")
+        region[0] = start
+        level[0] = start_level
+        bounds[0, 0] = i
+        bounds[0, 1] = s_end
+        bounds[0, 2] = j
+        bounds[0, 3] = u_end
+        top = 1
+        while top > 0:
+            top -= 1
+            a = region[top]
+            lvl = level[top]
+            b = a + (np.int64(1) << (3 * lvl))
+            ps0, ps1, pu0, pu1 = bounds[top, 0], bounds[top, 1], bounds[top, 2], bounds[top, 3]
+            s0 = ps0 + np.searchsorted(s_hi[ps0:ps1], a, side="right")
+            s1 = ps0 + np.searchsorted(s_lo[ps0:ps1], b, side="left")
+            u0 = pu0 + np.searchsorted(u_hi[pu0:pu1], a, side="right")
+            u1 = pu0 + np.searchsorted(u_lo[pu0:pu1], b, side="left")
+            if u1 <= u0 or s1 <= s0:
+                # One tree only. Aligned cubes nest, so a leaf larger than the region holds
+                # it all, and only the region is emitted.
+                only_map = u1 <= u0
+                first, last = (s0, s1) if only_map else (u0, u1)
+                if emitted + (last - first) > capacity:
+                    capacity = 2 * capacity + (last - first)
+                    grown_lo = np.empty(capacity, out_lo.dtype)
+                    grown_lo[:emitted] = out_lo[:emitted]
+                    out_lo = grown_lo
+                    grown_level = np.empty(capacity, out_level.dtype)
+                    grown_level[:emitted] = out_level[:emitted]
+                    out_level = grown_level
+                    grown_val = np.empty(capacity, out_val.dtype)
+                    grown_val[:emitted] = out_val[:emitted]
+                    out_val = grown_val
+                for i in range(first, last):
+                    if only_map:
+                        cube_lo, cube_level, value = s_lo[i], s_level[i], s_val[i]
+                    else:
+                        cube_lo, cube_level = u_lo[i], u_level[i]
+                        value = np.float32(0.0) + u_val[i]  # a new node's log-odds is 0
+                        # updateNodeLogOdds's clamping (written twice: numba cannot call
+                        # a kernel's wrapper)
+                        value = low if value < low else (high if value > high else value)
+                    if cube_level > lvl:
+                        cube_lo, cube_level = a, lvl
+                    if not only_map:
+                        changed += np.int64(1) << (3 * cube_level)
+                    out_lo[emitted] = cube_lo
+                    out_level[emitted] = cube_level
+                    out_val[emitted] = value
+                    emitted += 1
+                continue
+            s_whole = s1 - s0 == 1 and s_lo[s0] <= a and s_hi[s0] >= b
+            u_whole = u1 - u0 == 1 and u_lo[u0] <= a and u_hi[u0] >= b
+            if s_whole and u_whole:
+                # octomap's updateNode on a known voxel: no change at the bound the update
+                # pushes towards (its early abort), else a float32 add and clamping
+                # (updateNodeLogOdds).
+                update, stored = u_val[u0], s_val[s0]
+                if (update >= 0 and stored >= high) or (update <= 0 and stored <= low):
+                    value = stored
+                else:
+                    value = stored + update
+                    value = low if value < low else (high if value > high else value)
+                if value != stored:
+                    changed += np.int64(1) << (3 * lvl)
+                if emitted == capacity:
+                    capacity = 2 * capacity
+                    grown_lo = np.empty(capacity, out_lo.dtype)
+                    grown_lo[:emitted] = out_lo[:emitted]
+                    out_lo = grown_lo
+                    grown_level = np.empty(capacity, out_level.dtype)
+                    grown_level[:emitted] = out_level[:emitted]
+                    out_level = grown_level
+                    grown_val = np.empty(capacity, out_val.dtype)
+                    grown_val[:emitted] = out_val[:emitted]
+                    out_val = grown_val
+                out_lo[emitted] = a
+                out_level[emitted] = lvl
+                out_val[emitted] = value
+                emitted += 1
+                continue
+            child = np.int64(1) << (3 * (lvl - 1))
+            for i in range(7, -1, -1):  # child 0 popped first: Morton order out
+                region[top] = a + i * child
+                level[top] = lvl - 1
+                bounds[top, 0] = s0
+                bounds[top, 1] = s1
+                bounds[top, 2] = u0
+                bounds[top, 3] = u1
+                top += 1
+        i = s_end
+        j = u_end
     return out_lo, out_level, out_val, emitted, changed
+
+
+@kernel
+def _leaf_cubes(lo, level):
+    """Lower corner (voxel index, int32) and edge (voxels, int32) of Morton intervals:
+    the inverse of :func:`_cubes`, in the dtypes :class:`OctoMap` keeps."""
+    n = lo.shape[0]
+    origin = np.empty((n, 3), np.int32)
+    size = np.empty(n, np.int32)
+    for row in range(n):
+        for axis in range(3):
+            key = (lo[row] >> axis) & 0x249249249249  # every third bit, gathered back
+            key = (key | (key >> 2)) & 0x0C30C30C30C3
+            key = (key | (key >> 4)) & 0x00F00F00F00F
+            key = (key | (key >> 8)) & 0x0000FF0000FF
+            key = (key | (key >> 16)) & 0xFFFF
+            origin[row, axis] = key - KEY_OFFSET
+        size[row] = np.int64(1) << level[row]
+    return origin, size
 
 
 @kernel

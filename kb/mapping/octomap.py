@@ -816,17 +816,6 @@ def _morton(key):
     return code
 
 
-@kernel
-def _unmorton(code):
-    """The keys (x, y, z) of Morton codes: the inverse of :func:`_morton`."""
-    key = np.zeros((code.shape[0], 3), np.int64)
-    for row in range(code.shape[0]):
-        for bit in range(TREE_DEPTH):
-            for axis in range(3):
-                key[row, axis] |= ((code[row] >> (3 * bit + axis)) & 1) << bit
-    return key
-
-
 def octomap_from_voxels(occupied: np.ndarray, free: np.ndarray, resolution: float,
                         corner=(0, 0, 0)) -> OctoMap:
     """Build the pruned leaf set of a voxel grid, as octomap's ``prune`` leaves it.
