@@ -93,7 +93,8 @@ def job_progress(knowledge_base: KnowledgeBase, environment: str | None = None) 
 def run_next_job(knowledge_base: KnowledgeBase) -> bool:
     """Claim and do one due job; ``False`` when there is none."""
     now = time.time()
-    candidates = list(knowledge_base.run("jobs", state=Literal("pending")))
+    # Oldest first; pending jobs are at most remake_queue_limit, so the query lists them all.
+    candidates = list(reversed(knowledge_base.run("jobs", state=Literal("pending")).rows))
     candidates += [row for row in knowledge_base.run("jobs", state=Literal("running"))
                    if float(row["leaseUntil"].toPython()) < now]
     for row in candidates:
