@@ -110,6 +110,14 @@ class QueryTooLarge(RoboEarthError):
     code = "query_memory_limit"
 
 
+class StorageUnavailable(RoboEarthError):
+    """The blob store cannot be reached or refuses the service (503): the bucket is
+    missing, the credentials are refused, the server does not answer."""
+
+    status = 503
+    code = "storage_unavailable"
+
+
 class CorruptData(RoboEarthError):
     """Stored bytes no longer match their hash: the data directory is damaged (500)."""
 

@@ -8,7 +8,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
-from kb.blobs import BlobStore
+from kb.blobs import open_blob_store
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
 from kb.sparql.named import NamedQuery, load_named_queries
@@ -38,7 +38,7 @@ class KnowledgeBase:
     settings:
         The service's settings (:meth:`Settings.load` if omitted).
     in_memory:
-        Keep the RDF in memory and the blobs in ``settings.data`` (tests).
+        Keep the RDF in memory (tests); the blobs stay where ``settings.blobs`` says.
     store:
         A ready :class:`GraphStore` to use instead of opening one.
     """
@@ -53,7 +53,7 @@ class KnowledgeBase:
             self.store = OxigraphStore(None)
         else:
             self.store = OxigraphStore(data / "store")
-        self.blobs = BlobStore(data / "blobs")
+        self.blobs = open_blob_store(self.settings)
         self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
         #: Held around every check-then-write of a resource (does it exist? then store it),

@@ -71,9 +71,21 @@ def _base_iri(text: str) -> str:
     return text
 
 
+def _endpoint_url(text: str) -> str:
+    if text and not text.startswith(("http://", "https://")):
+        raise ValueError(f"expected an http(s) URL, got {text!r}")
+    return text
+
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("data", "./roboearth-data",
             "Directory of the on-disk store and its blobs.", str),
+    Setting("blobs", "",
+            "Where files (OctoMaps, map images) are kept: a folder, or s3://BUCKET/PREFIX "
+            "for S3-compatible object storage; empty for blobs/ under the data directory.", str),
+    Setting("s3_endpoint_url", "",
+            "URL of the S3 server for an s3:// blob store other than AWS (SeaweedFS, MinIO); "
+            "credentials come from the standard AWS variables.", _endpoint_url),
     Setting("base_iri", "http://localhost:5000/kb/",
             "Base under which environment, robot and map IRIs are minted; ends in '/'.", _base_iri),
     Setting("query_time_limit", 10.0,

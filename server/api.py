@@ -15,7 +15,7 @@ from kb.service.environments import (add_octomap_revision, attach_semantic_map,
                              environment_record, list_environments, register_environment,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
-from kb.service.maps import map_file, read_map
+from kb.service.maps import open_map_file, read_map
 from kb.service.robots import list_robots, register_robot, robot_record
 from kb.service.requests import MapRequest, map_service
 from server.app import current_kb
@@ -162,8 +162,11 @@ def map_download(map_id: str, role: str):
     record = read_map(knowledge_base, map_id)
     if role in record.files and request.if_none_match.contains(record.files[role].sha256):
         return _not_modified(record.files[role].sha256)
-    data, stored = map_file(knowledge_base, record, role)
-    response = Response(data, mimetype=stored.media_type)
+    # Streamed: a large OctoMap is sent in chunks as the blob store reads them, and the
+    # WSGI server closes the reader when the response ends (even an aborted one).
+    reader, stored = open_map_file(knowledge_base, record, role)
+    response = Response(reader, mimetype=stored.media_type)
+    response.content_length = reader.size
     response.set_etag(stored.sha256)
     response.headers["Cache-Control"] = IMMUTABLE
     response.headers["Content-Disposition"] = f'attachment; filename="{stored.file_name}"'

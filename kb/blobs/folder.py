@@ -1,51 +1,37 @@
-"""Content-addressed bytes beside the store: OctoMaps, PGM, YAML, PNG, named by sha256.
+"""Blobs as files in a folder: ``root/ab/abcdef…`` for a sha256 ``abcdef…``.
 
 A blob is written to a temporary file in its final directory, flushed to disk and
-renamed into place, so a crash leaves at worst a stray temporary file, never a
-partial blob under a real name. Reads check the hash.
+renamed into place (the directory fsynced too), so a crash leaves at worst a stray
+temporary file, never a partial blob under a real name; two writers of one blob each
+rename a complete copy of the same bytes, so either wins. Reads check the hash.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
-import re
 import tempfile
-from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from kb.errors import CorruptData, NotFound
-
-_SHA256 = re.compile(r"^[0-9a-f]{64}$")
-
-
-def sha256_hex(data: bytes) -> str:
-    """The lower-case hex sha256 of ``data``: a blob's name."""
-    return hashlib.sha256(data).hexdigest()
+from kb.blobs.base import BlobReader, blob_key, chunks_of, digest_of_key, put_in_parallel, read_ahead, sha256_hex
+from kb.errors import NotFound
 
 
-class BlobStore:
-    """Bytes under ``root``, at ``root/ab/abcdef…`` for a sha256 ``abcdef…``."""
+class FolderBlobStore:
+    """A :class:`~kb.blobs.base.BlobStore` of files under ``root``."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
 
+    def __repr__(self) -> str:
+        return f"FolderBlobStore({str(self.root)!r})"
+
     def put(self, data: bytes) -> str:
-        """Store ``data`` (a no-op if already there) and return its sha256."""
-        return self.put_many([data])[0]
+        return self._put(data)
 
     def put_many(self, items: Sequence[bytes]) -> list[str]:
-        """Store several blobs and return their sha256s, in order.
-
-        Their fsyncs run in parallel: each waits on the disk, and a map's files are
-        written together before its graph is committed.
-        """
-        if len(items) == 1:
-            return [self._put(items[0])]
-        with ThreadPoolExecutor(max_workers=min(len(items), 4)) as pool:
-            return list(pool.map(self._put, items))
+        return put_in_parallel(self._put, items)
 
     def _put(self, data: bytes) -> str:
         digest = sha256_hex(data)
@@ -67,32 +53,35 @@ class BlobStore:
         return digest
 
     def get(self, digest: str) -> bytes:
-        """The bytes named ``digest``.
+        return self.open(digest).read()
 
-        Raises
-        ------
-        NotFound
-            No blob has that name.
-        CorruptData
-            The file's content no longer hashes to its name.
-        """
+    def open(self, digest: str) -> BlobReader:
         path = self.path(digest)
         try:
-            data = path.read_bytes()
+            stream = path.open("rb")
         except FileNotFoundError:
             raise NotFound(f"no stored file with sha256 {digest}") from None
-        if sha256_hex(data) != digest:
-            raise CorruptData(f"stored file {digest} is corrupted: its content hash differs")
-        return data
+        try:
+            size = os.fstat(stream.fileno()).st_size
+            return read_ahead(BlobReader(digest, size, iter(chunks_of(stream.read)), stream.close))
+        except BaseException:
+            stream.close()
+            raise
 
     def exists(self, digest: str) -> bool:
         return self.path(digest).exists()
 
+    def digests(self) -> Iterator[str]:
+        for folder in sorted(self.root.iterdir()):
+            if folder.is_dir() and len(folder.name) == 2:
+                for entry in sorted(folder.iterdir()):
+                    digest = digest_of_key(f"{folder.name}/{entry.name}")
+                    if digest is not None and entry.is_file():
+                        yield digest
+
     def path(self, digest: str) -> Path:
         """Where the blob ``digest`` lives (whether or not it exists)."""
-        if not _SHA256.match(digest):
-            raise NotFound(f"not a sha256 name: {digest!r}")
-        return self.root / digest[:2] / digest
+        return self.root / blob_key(digest)
 
 
 def _fsync_directory(folder: Path) -> None:

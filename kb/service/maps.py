@@ -21,6 +21,7 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS, XSD
 
 import kb
+from kb.blobs import BlobReader
 from kb.errors import NotFound
 from kb.mapping.grid import OccupancyGrid, to_pgm, to_png, to_yaml
 from kb.literals import double, integer
@@ -256,11 +257,29 @@ def map_file(knowledge_base: KnowledgeBase, record: MapRecord, role: str) -> tup
     NotFound
         The map has no file of that role.
     """
+    stored = _stored_file(record, role)
+    return knowledge_base.blobs.get(stored.sha256), stored
+
+
+def open_map_file(knowledge_base: KnowledgeBase, record: MapRecord, role: str) -> tuple[BlobReader, StoredFile]:
+    """One file of a map opened for a streamed download (a large OctoMap is never held
+    whole): its bytes come in chunks, checked against their hash (see
+    :class:`kb.blobs.BlobReader`). The caller closes the reader.
+
+    Raises
+    ------
+    NotFound
+        The map has no file of that role.
+    """
+    stored = _stored_file(record, role)
+    return knowledge_base.blobs.open(stored.sha256), stored
+
+
+def _stored_file(record: MapRecord, role: str) -> StoredFile:
     if role not in record.files:
         raise NotFound(f"map {record.id} has no .{role} file; it has: "
                        f"{', '.join(sorted(record.files)) or 'none'}")
-    stored = record.files[role]
-    return knowledge_base.blobs.get(stored.sha256), stored
+    return record.files[role]
 
 
 def map_server_zip(members: list[tuple[str, bytes]]) -> bytes:
