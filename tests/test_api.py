@@ -8,9 +8,11 @@ import zipfile
 import pytest
 import yaml
 
+from kb.blobs import CHUNK_BYTES
 from kb.service.demo import DEMO_URDF, hospital_room_voxels
 from kb.mapping.octomap import octomap_from_voxels, write_bt
 from tests.conftest import shared_file
+from tests.service_client import multipart
 
 
 @pytest.fixture
@@ -187,6 +189,22 @@ def test_downloads_carry_their_hash_and_are_immutable(stocked):
         assert etag == hashlib.sha256(response.data).hexdigest()
         again = stocked.get(localization["links"][role], headers={"If-None-Match": f'"{etag}"'})
         assert again.status_code == 304 and again.data == b""
+
+
+def test_a_large_octomap_download_streams_in_chunks(client, auth):
+    campus = shared_file("octomaps/fr_campus.bt").read_bytes()
+    assert len(campus) > 2 * CHUNK_BYTES - 1
+    # Sent as bytes: the test client would spool a large file to a temporary file it never closes.
+    body, content_type = multipart({"uid": "campus"}, {"octomap": ("fr_campus.bt", campus)})
+    created = client.post("/api/environments", data=body, content_type=content_type, headers=auth)
+    assert created.status_code == 201, created.get_json()
+    link = created.get_json()["octomap"]["links"]["bt"]
+    response = client.get(link, buffered=False)
+    assert response.is_streamed and response.content_length == len(campus)
+    chunks = list(response.response)  # as the WSGI server sends them, never the file whole
+    response.close()
+    assert len(chunks) >= 2 and max(map(len, chunks)) <= CHUNK_BYTES
+    assert b"".join(chunks) == campus
 
 
 def test_the_zip_unpacks_into_a_yaml_and_the_image_it_names(stocked):
