@@ -13,8 +13,8 @@ one name send the same bytes, so either wins. Reads check the hash as they strea
 from __future__ import annotations
 
 import base64
+import functools
 import re
-import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
@@ -22,6 +22,7 @@ import boto3
 import botocore.session
 from botocore.config import Config
 from botocore.exceptions import BotoCoreError, ClientError
+from botocore.response import StreamingBody
 
 from kb.blobs.base import BlobReader, CHUNK_BYTES, blob_key, digest_of_key, put_in_parallel, read_ahead, sha256_hex
 from kb.errors import NotFound, StorageUnavailable
@@ -55,19 +56,17 @@ def parse_s3_location(location: str) -> tuple[str, str]:
     return bucket, prefix
 
 
-_LOADER_LOCK = threading.Lock()
-_LOADER: list = []
+@functools.cache
+def _model_loader():
+    """One loader of botocore's service models per process: it reads S3's (~0.5 s) once."""
+    return botocore.session.Session().get_component("data_loader")
 
 
 def _session() -> boto3.session.Session:
-    """A new session (so it reads the credentials as they are now; a session is not safe
-    to share across threads, the client it makes is) that shares one loader of S3's
-    service model, read once per process (~0.5 s) rather than per store."""
+    """A new session, so it reads the credentials as they are now (a session is not safe
+    to share across threads; the client it makes is), over the process's model loader."""
     core = botocore.session.Session()
-    with _LOADER_LOCK:
-        if not _LOADER:
-            _LOADER.append(core.get_component("data_loader"))
-        core.register_component("data_loader", _LOADER[0])
+    core.register_component("data_loader", _model_loader())
     return boto3.session.Session(botocore_session=core)
 
 
@@ -132,7 +131,7 @@ class S3BlobStore:
             body.close()
             raise
 
-    def _chunks(self, body, digest: str) -> Iterator[bytes]:
+    def _chunks(self, body: StreamingBody, digest: str) -> Iterator[bytes]:
         with self._errors(digest):
             yield from body.iter_chunks(CHUNK_BYTES)
 
