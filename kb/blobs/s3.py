@@ -90,9 +90,12 @@ class S3BlobStore:
         self.bucket = bucket
         self.prefix = prefix.strip("/")
         self.endpoint_url = endpoint_url or None
+        # Bounded waits: with a volume server down SeaweedFS's gateway keeps a write
+        # waiting (replication 001 needs both copies), and a request must not hang for
+        # minutes. 15 s is the longest silence between bytes, not a transfer's whole time.
         config = Config(
-            max_pool_connections=connections, connect_timeout=5, read_timeout=60,
-            retries={"max_attempts": 3, "mode": "standard"},
+            max_pool_connections=connections, connect_timeout=5, read_timeout=15,
+            retries={"max_attempts": 2, "mode": "standard"},
             s3={"addressing_style": "path"} if self.endpoint_url else {})
         self._client = _session().client("s3", endpoint_url=self.endpoint_url, config=config)
 
