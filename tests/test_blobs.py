@@ -173,3 +173,15 @@ def _closed_port() -> int:
     from tests.live_server import free_port
 
     return free_port()
+
+
+def test_s3_refuses_bytes_that_do_not_match_the_name_they_are_sent_under(s3_location, tmp_path, monkeypatch):
+    import kb.blobs.s3
+
+    blobs = open_blob_store(Settings.load({"data": str(tmp_path), "blobs": s3_location}))
+    # As if the bytes were damaged between hashing and sending: the checksum sent with
+    # the PUT is the name's, so the server refuses them and nothing is stored.
+    monkeypatch.setattr(kb.blobs.s3, "sha256_hex", lambda data: sha256_hex(data + b"!"))
+    with pytest.raises(StorageUnavailable, match="BadDigest"):
+        blobs.put(b"damaged on the way")
+    assert list(blobs.digests()) == []
