@@ -19,6 +19,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import boto3
+import botocore.loaders
 import botocore.session
 from botocore.config import Config
 from botocore.exceptions import BotoCoreError, ClientError
@@ -57,7 +58,7 @@ def parse_s3_location(location: str) -> tuple[str, str]:
 
 
 @functools.cache
-def _model_loader():
+def _model_loader() -> botocore.loaders.Loader:
     """One loader of botocore's service models per process: it reads S3's (~0.5 s) once."""
     return botocore.session.Session().get_component("data_loader")
 
