@@ -205,6 +205,9 @@ def test_a_large_octomap_download_streams_in_chunks(client, auth):
     response.close()
     assert len(chunks) >= 2 and max(map(len, chunks)) <= CHUNK_BYTES
     assert b"".join(chunks) == campus
+    head = client.head(link)
+    head.close()  # as a WSGI server does: the reader is closed unread (no file left open)
+    assert head.status_code == 200 and head.content_length == len(campus) and head.data == b""
 
 
 def test_the_zip_unpacks_into_a_yaml_and_the_image_it_names(stocked):
