@@ -4,6 +4,7 @@ remade for the robots served, with their changes, and the events that tell of it
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -203,3 +204,17 @@ def test_bad_update_bytes_are_refused(stocked):
         merge_octomap_update(stocked, "room", b"not an octomap at all")
 
 
+
+
+def test_an_event_stream_on_one_handle_hears_a_write_through_another_within_a_second(knowledge_base, stocked, room):
+    from kb.service.events import event_stream
+
+    other = KnowledgeBase(knowledge_base.settings.replace(event_poll_interval=0.05), store=knowledge_base.store)
+    stream = iter(event_stream(other, None, other.iri("environments", "room")))
+    assert next(stream).startswith("retry:")
+    merge_octomap_update(knowledge_base, "room", a_box_update(room))
+    written = time.monotonic()
+    chunk = next(stream)
+    assert time.monotonic() - written < 1.0
+    assert "event: octomap.revised" in chunk
+    stream.close()
