@@ -116,6 +116,12 @@ def latency_figures(runs: int = 5) -> tuple[float, float]:
         decoded = read_octomap(geb079)
         revised, generated = [], []
         for run in range(runs):
+            # The previous run's maps are all remade first: its events are not this one's.
+            while True:
+                counts = json.loads(_request(url + "/api/environments/geb079/remaking"))["counts"]
+                if counts["pending"] == 0 and counts["running"] == 0:
+                    break
+                time.sleep(0.05)
             _request(url + "/api/map-requests", json.dumps({"environment": "geb079", "robot": "pr2"}).encode(),
                      {"Content-Type": "application/json"})
             stream = socket.create_connection(("127.0.0.1", port), timeout=60)
@@ -138,7 +144,7 @@ def latency_figures(runs: int = 5) -> tuple[float, float]:
 
             reader = threading.Thread(target=read, daemon=True)
             reader.start()
-            started.wait(10)
+            assert started.wait(120), "the event stream did not start"
             # A box appears at the laser's height, somewhere new each run.
             box = np.zeros((8, 8, 8), bool)
             corner = (int(decoded.origin[:, 0].min()) + 40 + 16 * run, 0, 0)
@@ -189,7 +195,7 @@ def delivery_figure(events: int = 200) -> float:
 def main() -> None:
     ours, theirs = fusion_figures()
     print(f"fusion of 10 % of fr_campus.bt's leaves: ours {ours * 1000:.0f} ms, pyoctomap "
-          f"{theirs * 1000:.0f} ms, ratio {ours / theirs:.2f}x (goal <= 0.5x)")
+          f"{theirs * 1000:.0f} ms, ratio {ours / theirs:.2f}x (goal <= 0.5x)", flush=True)
     revised, generated = latency_figures()
     print(f"update answered -> octomap.revised on SSE: {revised * 1000:.0f} ms; "
           f"-> first map.generated (remade map stored) on SSE: {generated * 1000:.0f} ms (median of 5)")
