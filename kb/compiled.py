@@ -1,4 +1,5 @@
-"""Compiled kernels for the few loops that cannot be numpy: one decorator, :func:`kernel`.
+"""Compiled kernels for the few loops that cannot be numpy: one decorator, :func:`kernel`
+(and :func:`inline` for the small functions kernels share).
 
 A kernel is compiled by numba in nopython mode on its first call, not at import, so
 that importing ``kb`` (and every command that never decodes a map) stays fast. The
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import types
 
 
 def kernel(function):
@@ -35,9 +37,26 @@ def kernel(function):
     return call
 
 
+def inline(function):
+    """Decorate a small function that kernels call: it is compiled into each kernel that
+    names it (numba's ``inline='always'``), and stays a plain function for Python."""
+    function.inline_into_kernels = True
+    return function
+
+
 def _compile(function):
     import numba
 
+    helpers = {name: value for name, value in function.__globals__.items()
+               if getattr(value, "inline_into_kernels", False)}
+    if helpers:
+        # The kernel sees each helper as a numba function; the module keeps the plain one.
+        namespace = dict(function.__globals__)
+        namespace.update({name: numba.njit(inline="always")(helper)
+                          for name, helper in helpers.items()})
+        function = functools.update_wrapper(
+            types.FunctionType(function.__code__, namespace, function.__name__,
+                               function.__defaults__, function.__closure__), function)
     try:
         return numba.njit(cache=True, nogil=True)(function)
     except RuntimeError:  # "cannot cache function ...: no locator available for file ..."
