@@ -643,19 +643,8 @@ def write_bt(octomap: OctoMap) -> bytes:
         raise BadInput(f"origin, size and log_odds disagree on the number of leaves: "
                        f"{origin.shape[0]}, {size.shape[0]}, {occupied.shape[0]}")
     depth = _leaf_depth(origin, size)
-    key = origin + KEY_OFFSET
-    morton = _morton(key)
-
-    # Inner nodes at each depth: the distinct ancestors of the leaves below it.
-    inner = []  # per depth k: sorted unique prefixes (morton >> 3 * (16 - k))
-    for k in range(TREE_DEPTH):
-        prefixes = np.unique(morton[depth > k] >> (3 * (TREE_DEPTH - k)))
-        leaves_here = morton[depth == k] >> (3 * (TREE_DEPTH - k))
-        if leaves_here.size and np.isin(leaves_here, prefixes).any():
-            raise BadInput("leaves overlap: a leaf contains another leaf")
-        inner.append(prefixes)
-    if np.unique(np.stack([morton, depth]), axis=1).shape[1] != morton.size:
-        raise BadInput("leaves overlap: the same leaf appears twice")
+    morton = _morton(origin + KEY_OFFSET)
+    inner = _inner_nodes(morton, depth)
 
     codes = [np.zeros(prefixes.size, np.int64) for prefixes in inner]
     for k in range(TREE_DEPTH):
@@ -682,6 +671,77 @@ def write_bt(octomap: OctoMap) -> bytes:
               "# (feel free to add / change comments, but leave the first line as it is!)\n"
               f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
     return header + (records.tobytes() if nodes else b"")
+
+
+def _inner_nodes(morton: np.ndarray, depth: np.ndarray) -> list[np.ndarray]:
+    """Per depth k < 16, the sorted prefix codes (``morton >> 3 * (16 - k)``) of the
+    inner nodes above the leaves; checks that no leaf contains another or repeats."""
+    inner = []
+    for k in range(TREE_DEPTH):
+        prefixes = np.unique(morton[depth > k] >> (3 * (TREE_DEPTH - k)))
+        leaves_here = morton[depth == k] >> (3 * (TREE_DEPTH - k))
+        if leaves_here.size and np.isin(leaves_here, prefixes).any():
+            raise BadInput("leaves overlap: a leaf contains another leaf")
+        inner.append(prefixes)
+    if np.unique(np.stack([morton, depth]), axis=1).shape[1] != morton.size:
+        raise BadInput("leaves overlap: the same leaf appears twice")
+    return inner
+
+
+def write_ot(octomap: OctoMap) -> bytes:
+    """Encode the leaves as a full ``.ot`` file (``AbstractOcTree::write``) of an ``OcTree``.
+
+    Every node, depth first, is its float32 log-odds and a byte of which children
+    follow; an inner node holds the largest log-odds below it, as octomap keeps it
+    (``updateOccupancyChildren``). The leaves are written as given (no pruning).
+
+    Raises
+    ------
+    BadInput
+        As :func:`write_bt`.
+    """
+    origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
+    size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
+    log_odds = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1)
+    depth = _leaf_depth(origin, size)
+    morton = _morton(origin + KEY_OFFSET)
+    inner = _inner_nodes(morton, depth)
+    # Values and child masks of inner nodes, bottom-up.
+    value = [np.full(prefixes.size, -np.inf, np.float32) for prefixes in inner]
+    mask = [np.zeros(prefixes.size, np.uint8) for prefixes in inner]
+    for k in range(TREE_DEPTH - 1, -1, -1):
+        here = depth == k + 1
+        child = morton[here] >> (3 * (TREE_DEPTH - k - 1))
+        child_value = log_odds[here]
+        if k + 1 < TREE_DEPTH:
+            child = np.concatenate([child, inner[k + 1]])
+            child_value = np.concatenate([child_value, value[k + 1]])
+        parent = np.searchsorted(inner[k], child >> 3)
+        np.maximum.at(value[k], parent, child_value)
+        np.bitwise_or.at(mask[k], parent, (1 << (child & 7)).astype(np.uint8))
+    nodes = sum(p.size for p in inner) + morton.size
+    if nodes and inner[0].size == 0:
+        raise BadInput("a tree that is one leaf (the root) cannot be written")
+    starts = np.concatenate([p << (3 * (TREE_DEPTH - k)) for k, p in enumerate(inner)] + [morton])
+    node_depth = np.concatenate([np.full(p.size, k) for k, p in enumerate(inner)] + [depth])
+    records = np.zeros(nodes, dtype=[("log_odds", "<f4"), ("children", "u1")])
+    records["log_odds"] = np.concatenate(value + [log_odds])
+    records["children"] = np.concatenate(mask + [np.zeros(morton.size, np.uint8)])
+    order = np.lexsort((node_depth, starts))  # depth first: a node before its descendants
+    header = (f"{OT_HEADER.decode()}\n"
+              "# (feel free to add / change comments, but leave the first line as it is!)\n#\n"
+              f"id OcTree\nsize {nodes}\nres {float(octomap.resolution)!r}\ndata\n").encode()
+    return header + records[order].tobytes()
+
+
+def max_likelihood(octomap: OctoMap, clamp_min: float = float(FREE_LOG_ODDS),
+                   clamp_max: float = float(OCCUPIED_LOG_ODDS)) -> OctoMap:
+    """octomap's ``toMaxLikelihood``: occupied leaves (log-odds >= 0) get ``clamp_max``,
+    the others ``clamp_min`` (log-odds, float32)."""
+    log_odds = np.where(octomap.log_odds >= np.float32(0.0), np.float32(clamp_max),
+                        np.float32(clamp_min)).astype(np.float32)
+    return OctoMap(octomap.resolution, octomap.tree_type, octomap.origin, octomap.size,
+                   log_odds, octomap.color)
 
 
 def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:

@@ -755,7 +755,29 @@ def _rebuild(resolution: float, start: np.ndarray, depth: np.ndarray, value: np.
         off = ~_member(children, on_path)
         level_codes[d + 1].append(children[off])
         level_values[d + 1].append(child_value[off])
-    # Collapse bottom-up, only at nodes on the paths.
+    return _collapse(resolution, level_codes, level_values,
+                     lambda d, parents: _member(parents, path[d]))
+
+
+def prune(octomap: OctoMap) -> OctoMap:
+    """octomap's ``prune()``: below the root, bottom-up, every node whose eight children
+    are leaves of one log-odds becomes one leaf (whose value it takes)."""
+    start, depth = leaf_codes(octomap)
+    level_codes = [[start[depth == d] >> (3 * (TREE_DEPTH - d))] for d in range(TREE_DEPTH + 1)]
+    level_values = [[octomap.log_odds[depth == d]] for d in range(TREE_DEPTH + 1)]
+    return _collapse(octomap.resolution, level_codes, level_values,
+                     lambda d, parents: np.full(parents.shape[0], d > 0))
+
+
+def _collapse(resolution: float, level_codes: list[list[np.ndarray]],
+              level_values: list[list[np.ndarray]], allowed) -> OctoMap:
+    """Collapse leaves bottom-up, as ``pruneNode``: at each depth, a parent that
+    ``allowed(parent depth, parent codes)`` admits and whose eight children are all
+    leaves of one value becomes a leaf of that value (child 0's, as octomap copies it).
+
+    ``level_codes[d]``/``level_values[d]``: arrays of the leaves at depth ``d`` (prefix
+    codes ``morton >> 3 * (16 - d)``) and their log-odds.
+    """
     out_codes, out_depth, out_values = [], [], []
     carry_codes = np.zeros(0, np.int64)
     carry_values = np.zeros(0, np.float32)
@@ -769,16 +791,15 @@ def _rebuild(resolution: float, start: np.ndarray, depth: np.ndarray, value: np.
         carry_codes = np.zeros(0, np.int64)
         carry_values = np.zeros(0, np.float32)
         if codes.size:
-            boundary = np.flatnonzero(np.diff(parent)) + 1
-            group = np.concatenate([[0], boundary])
+            group = np.concatenate([[0], np.flatnonzero(np.diff(parent)) + 1])
             sizes = np.diff(np.concatenate([group, [codes.size]]))
             low = np.minimum.reduceat(vals, group)
             high = np.maximum.reduceat(vals, group)
-            full = (sizes == 8) & (low == high) & _member(parent[group], path[d - 1])
+            full = (sizes == 8) & (low == high) & allowed(d - 1, parent[group])
             if full.any():
                 collapse = np.repeat(full, sizes)
                 carry_codes = parent[group][full]
-                carry_values = vals[group][full]  # child 0's value (all are equal)
+                carry_values = vals[group][full]
         out_codes.append(codes[~collapse] << (3 * (TREE_DEPTH - d)))
         out_depth.append(np.full(int((~collapse).sum()), d, np.int64))
         out_values.append(vals[~collapse])
