@@ -89,6 +89,12 @@ SETTINGS: tuple[Setting, ...] = (
             "0.1 s); 0 for no limit.", _non_negative_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
+    Setting("scan_max_points", 10_000_000,
+            "Most points one scan upload (all its files) or build-octomap run may insert.",
+            _positive_int),
+    Setting("scan_max_voxels", 30_000_000,
+            "Most voxels inserting scans may change (about 24 bytes of memory each).",
+            _positive_int),
     Setting("occupancy_threshold", 0.5,
             "Occupancy probability at or above which an OctoMap leaf is occupied "
             "(octomap's isNodeOccupied uses 0.5).", _probability),

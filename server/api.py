@@ -8,6 +8,7 @@ reads, and map requests that only name stored resources, are public.
 from __future__ import annotations
 
 import functools
+import json
 
 from flask import Blueprint, Response, jsonify, request, url_for
 
@@ -15,7 +16,9 @@ from kb.service.environments import (add_octomap_revision, attach_semantic_map,
                              environment_record, list_environments, register_environment,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
+from kb.mapping.scans import SensorModel
 from kb.service.maps import map_file, read_map
+from kb.service.scans import ScanFile, insert_environment_scans
 from kb.service.robots import list_robots, register_robot, robot_record
 from kb.service.requests import MapRequest, map_service
 from server.app import current_kb
@@ -92,6 +95,47 @@ def environment(uid: str):
 def add_octomap(uid: str):
     octomap, name = _upload("octomap")
     return jsonify(add_octomap_revision(current_kb(), uid, octomap, name)), 201
+
+
+@api.post("/environments/<uid>/scans")
+@requires_token
+def add_scans(uid: str):
+    if request.mimetype != "multipart/form-data":
+        raise UnsupportedMediaType("send scans as multipart/form-data")
+    uploads = request.files.getlist("scan")
+    poses = _poses(len(uploads))
+    files = [ScanFile(upload.read(), upload.filename, pose) for upload, pose in zip(uploads, poses)]
+    model = {name: request.form[name] for name in ("prob_hit", "prob_miss", "clamp_min", "clamp_max")
+             if request.form.get(name)}
+    record = insert_environment_scans(
+        current_kb(), uid, files, resolution=request.form.get("resolution") or None,
+        max_range=_number_field("max_range", -1.0), sensor_model=SensorModel(**model))
+    return jsonify(record), 201
+
+
+def _poses(count: int) -> list:
+    """The ``poses`` field (or sidecar file): a JSON array with one pose (or null) per scan."""
+    text, _ = _upload("poses", required=False)
+    if text is None:
+        return [None] * count
+    try:
+        poses = json.loads(text)
+    except ValueError as error:
+        raise BadInput(f"'poses' is not JSON: {error}", code="bad_pose") from None
+    if not isinstance(poses, list) or len(poses) != count:
+        raise BadInput(f"'poses' must be a JSON array of {count} entries (a pose or null per "
+                       f"scan file, in order), got {str(text[:80])!r}", code="bad_pose")
+    return poses
+
+
+def _number_field(name: str, default: float) -> float:
+    value = request.form.get(name)
+    if value in (None, ""):
+        return default
+    try:
+        return float(value)
+    except ValueError:
+        raise BadInput(f"{name} must be a number, got {value!r}", code=f"bad_{name}") from None
 
 
 @api.post("/environments/<uid>/semantic-maps")

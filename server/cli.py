@@ -91,6 +91,58 @@ def token_list(data_dir: str | None) -> None:
         click.echo(f"{name}\t{entry['created']}\t{'revoked' if entry['revoked'] else 'active'}")
 
 
+@main.command("build-octomap")
+@click.argument("scans", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--resolution", required=True, type=float, help="Voxel edge, metres.")
+@click.option("--max-range", type=float, default=-1.0, show_default=True,
+              help="Longest ray, metres; negative for no limit.")
+@click.option("--prob-hit", type=float, default=0.7, show_default=True)
+@click.option("--prob-miss", type=float, default=0.4, show_default=True)
+@click.option("--clamp-min", type=float, default=0.1192, show_default=True)
+@click.option("--clamp-max", type=float, default=0.971, show_default=True)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="map.bt (occupancy, pruned) or map.ot (full log-odds).")
+def build_octomap(scans: tuple[str, ...], resolution: float, max_range: float, prob_hit: float,
+                  prob_miss: float, clamp_min: float, clamp_max: float, output: str) -> None:
+    """Build an OctoMap from scans, as octomap's insertPointCloud (and graph2tree) does.
+
+    SCANS are octomap ScanGraphs (.graph), scan logs (log2graph's text), PLY or PCD
+    point clouds, optionally bzip2-compressed, inserted in order. A point cloud's
+    sensor pose is read from SCAN.pose.json beside it
+    ({"origin": [x, y, z], "orientation": [w, x, y, z]} or "rpy": [roll, pitch, yaw]),
+    else a PCD's VIEWPOINT, else the origin.
+    """
+    import json
+    from pathlib import Path
+
+    from kb.mapping.scan_files import read_scan_file
+    from kb.mapping.scans import SensorModel, encode_octomap, insert_scans
+    from kb.settings import Settings
+
+    file_format = Path(output).suffix.lstrip(".")
+    if file_format not in ("bt", "ot"):
+        raise click.BadParameter("the output must end in .bt or .ot", param_hint="-o")
+    settings = Settings.load()
+    model = SensorModel(prob_hit, prob_miss, clamp_min, clamp_max)
+    loaded, points = [], 0
+    for name in scans:
+        sidecar = Path(name + ".pose.json")
+        try:
+            pose = json.loads(sidecar.read_text()) if sidecar.exists() else None
+        except ValueError as error:
+            raise click.ClickException(f"{sidecar} is not JSON: {error}") from None
+        found = read_scan_file(Path(name).read_bytes(), pose=pose, name=name,
+                               max_points=settings.scan_max_points - points,
+                               max_bytes=settings.max_upload_bytes)
+        points += sum(scan.point_count for scan in found)
+        loaded += found
+    tree = insert_scans(loaded, resolution, max_range=max_range, sensor_model=model,
+                        max_voxels=settings.scan_max_voxels)
+    Path(output).write_bytes(encode_octomap(tree, file_format, model))
+    click.echo(f"{output}: {len(loaded)} scans, {points} points, {tree.leaf_count} leaves "
+               f"at {resolution} m")
+
+
 def _package_path(value: str) -> tuple[str, str]:
     name, sep, folder = value.partition("=")
     if not sep or not name or not folder:

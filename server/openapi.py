@@ -94,6 +94,26 @@ def openapi_document() -> dict:
                 "parameters": [_path_uid()],
                 "requestBody": _multipart({"octomap": _FILE}, ["octomap"]),
                 "responses": {"201": {"description": "Added", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/scans": {"post": {
+                "summary": "Insert scans into the current OctoMap (or a new one) as octomap's "
+                           "insertPointCloud does; the result is a new revision",
+                "description": "scan: one or more files (octomap ScanGraph .graph, scan log, PLY or "
+                               "PCD, optionally bzip2). poses: a JSON array with one entry per scan "
+                               "file, in order: null, or {origin: [x, y, z], orientation: [w, x, y, z]} "
+                               "or {origin, rpy: [roll, pitch, yaw]} for a point cloud. resolution "
+                               "(metres) is needed when the environment has no OctoMap yet. The sensor "
+                               "model defaults to octomap's (0.7, 0.4, 0.1192, 0.971).",
+                "security": _BEARER,
+                "parameters": [_path_uid()],
+                "requestBody": _multipart({"scan": {"type": "array", "items": _FILE},
+                                           "poses": {"type": "string"},
+                                           "resolution": {"type": "number"},
+                                           "max_range": {"type": "number"},
+                                           "prob_hit": {"type": "number"}, "prob_miss": {"type": "number"},
+                                           "clamp_min": {"type": "number"}, "clamp_max": {"type": "number"}},
+                                          ["scan"]),
+                "responses": {"201": {"description": "The environment with its new revision",
+                                      "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
             "/api/environments/{uid}/semantic-maps": {"post": {
                 "summary": "Attach a KnowRob semantic environment map (OWL)", "security": _BEARER,
                 "parameters": [_path_uid()],

@@ -50,6 +50,11 @@ def octomap_leaves(path: Path) -> ReferenceLeaves:
     else:
         tree = pyoctomap.OcTree(0.1)
         assert tree.readBinary(str(path)), f"octomap cannot read {path}"
+    return tree_leaves(tree)
+
+
+def tree_leaves(tree) -> ReferenceLeaves:
+    """The leaves of a pyoctomap tree, from its leaf iterator."""
     resolution = tree.getResolution()
     centres, sizes, log_odds, colors = [], [], [], []
     with_color = isinstance(tree, pyoctomap.ColorOcTree)
@@ -69,6 +74,26 @@ def octomap_leaves(path: Path) -> ReferenceLeaves:
                      - voxels[:, None] / 2).astype(np.int64)
     return ReferenceLeaves(resolution, corner, voxels, np.array(log_odds, np.float32),
                            np.array(colors, np.uint8).reshape(-1, 3) if with_color else None)
+
+
+def inserted_by_octomap(scans, resolution: float, *, max_range: float = -1.0, model=None,
+                        tree=None):
+    """pyoctomap's ``insertPointCloud`` of each ``(sensor-frame points, (x, y, z, roll, pitch,
+    yaw))``, one after the other: the points moved by pyoctomap's own ``Pointcloud.transform``,
+    the sensor origin at the pose's translation. Returns the tree (pass it back to insert more)."""
+    if tree is None:
+        tree = pyoctomap.OcTree(resolution)
+        if model is not None:
+            tree.setProbHit(model.prob_hit)
+            tree.setProbMiss(model.prob_miss)
+            tree.setClampingThresMin(model.clamp_min)
+            tree.setClampingThresMax(model.clamp_max)
+    for points, pose in scans:
+        cloud = pyoctomap.Pointcloud(np.asarray(points, np.float64))
+        cloud.transform(*pose)
+        origin = np.array(pose[:3], np.float32).astype(np.float64)
+        tree.insertPointCloud(cloud.to_numpy(), origin, max_range=max_range)
+    return tree
 
 
 def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,

@@ -92,12 +92,13 @@ class ServiceServer:
 
 
 def multipart(fields: dict, files: dict) -> tuple[bytes, str]:
-    """A multipart/form-data body: ``files`` maps field -> (file name, bytes)."""
+    """A multipart/form-data body: ``files`` maps field -> (file name, bytes), or is a
+    list of (field, (file name, bytes)) pairs for a field sent several times."""
     boundary = "roboearth-test-boundary-7f3a"
     parts = []
     for name, value in fields.items():
         parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode())
-    for name, (file_name, data) in files.items():
+    for name, (file_name, data) in (files.items() if isinstance(files, dict) else files):
         parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{file_name}"\r\n'
                      f"Content-Type: application/octet-stream\r\n\r\n".encode() + data + b"\r\n")
     parts.append(f"--{boundary}--\r\n".encode())

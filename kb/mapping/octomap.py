@@ -668,7 +668,7 @@ def write_bt(octomap: OctoMap) -> bytes:
     records[:, 1] = stream >> 8
     nodes = stream.size + morton.size
     header = (f"{BT_HEADER.decode()}\n"
-              "# (feel free to add / change comments, but leave the first line as it is!)\n"
+              "# (feel free to add / change comments, but leave the first line as it is!)\n#\n"
               f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
     return header + (records.tobytes() if nodes else b"")
 

@@ -832,3 +832,24 @@ def _member(values: np.ndarray, sorted_set: np.ndarray) -> np.ndarray:
     at = np.searchsorted(sorted_set, values)
     at[at == sorted_set.size] = 0
     return sorted_set[at] == values
+
+
+def encode_octomap(octomap: OctoMap, file_format: str,
+                   sensor_model: SensorModel = SensorModel()) -> bytes:
+    """The tree as ``graph2tree`` writes it: ``"ot"`` keeps the full log-odds (its
+    ``.bt.ot``); ``"bt"`` is octomap's ``writeBinary``: each leaf made maximum-likelihood
+    (``toMaxLikelihood``, to the model's clamping bounds), the tree pruned, occupancy only.
+
+    Raises
+    ------
+    BadInput
+        ``file_format`` is neither ``"ot"`` nor ``"bt"``.
+    """
+    from kb.mapping.octomap import max_likelihood, write_bt, write_ot
+
+    if file_format == "ot":
+        return write_ot(octomap)
+    if file_format == "bt":
+        return write_bt(prune(max_likelihood(octomap, *sensor_model.clamp_log_odds)))
+    raise BadInput(f"an OctoMap is written as 'bt' or 'ot', not {file_format!r}",
+                   code="bad_format")

@@ -19,6 +19,62 @@ DEMO_ROBOT = "demo-rover"
 RESOLUTION = 0.05  # metres per voxel
 
 
+#: The room's solid parts, boxes [x0, x1) × [y0, y1) × [z0, z1) in metres (room frame).
+HOSPITAL_ROOM_BOXES = (
+    (-0.2, 8.2, -0.2, 6.2, -0.05, 0.0),   # floor
+    (-0.2, 0.0, -0.2, 6.2, 0.0, 2.55),    # west wall
+    (8.0, 8.2, -0.2, 6.2, 0.0, 2.55),     # east wall
+    (-0.2, 3.5, -0.2, 0.0, 0.0, 2.55),    # south wall, west of the door
+    (4.5, 8.2, -0.2, 0.0, 0.0, 2.55),     # south wall, east of the door
+    (3.5, 4.5, -0.2, 0.0, 2.1, 2.55),     # above the door
+    (-0.2, 8.2, 6.0, 6.2, 0.0, 2.55),     # north wall
+    (0.3, 2.3, 4.6, 5.6, 0.0, 0.55),      # bed
+    (0.3, 0.5, 5.6, 5.8, 0.0, 1.0),       # bed's headboard
+    *((x, x + 0.05, y, y + 0.05, 0.0, 0.70)  # table legs
+      for x, y in ((5.0, 2.0), (6.15, 2.0), (5.0, 2.75), (6.15, 2.75))),
+    (5.0, 6.2, 2.0, 2.8, 0.70, 0.75),     # table top
+    (7.3, 7.9, 4.8, 5.8, 0.0, 1.8),       # cabinet
+)
+
+
+def _index(value: float, axis: int, corner: tuple[int, int, int]) -> int:
+    return int(round(value / RESOLUTION)) - corner[axis]
+
+
+def hospital_room_scan(origin: tuple[float, float, float], yaw: float = 0.0, *,
+                       azimuths: int = 180, elevations: int = 60) -> np.ndarray:
+    """A synthetic 3D laser scan of the room from a sensor at ``origin`` turned by ``yaw``.
+
+    Rays on a spherical grid (``azimuths`` × ``elevations``, elevation -75° to +75°) are
+    cast against :data:`HOSPITAL_ROOM_BOXES`; each ray ends where it first meets one, and
+    rays that meet none (out through the door) are dropped.
+
+    Returns
+    -------
+    ndarray of float32, shape (n, 3)
+        End points in the sensor's frame (metres): the pose to insert them with is
+        ``origin`` and roll, pitch, yaw ``(0, 0, yaw)``.
+    """
+    azimuth, elevation = np.meshgrid(np.linspace(-np.pi, np.pi, azimuths, endpoint=False),
+                                     np.radians(np.linspace(-75, 75, elevations)), indexing="ij")
+    local = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                      np.sin(elevation)], axis=-1).reshape(-1, 3)
+    turn = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    world = local @ turn.T
+    boxes = np.array(HOSPITAL_ROOM_BOXES, dtype=np.float64)
+    low, high = boxes[:, 0::2], boxes[:, 1::2]  # (m, 3) corners
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / world[:, None, :]
+        t0 = (low[None] - np.asarray(origin)[None, None]) * inverse
+        t1 = (high[None] - np.asarray(origin)[None, None]) * inverse
+    near = np.nanmax(np.minimum(t0, t1), axis=2)
+    far = np.nanmin(np.maximum(t0, t1), axis=2)
+    hit = (far >= near) & (far > 0)
+    distance = np.where(hit, np.maximum(near, 0.0), np.inf).min(axis=1)
+    keep = np.isfinite(distance)
+    return (local[keep] * distance[keep, None]).astype(np.float32)
+
+
 def hospital_room_voxels() -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
     """Occupied and free voxels of an 8 m × 6 m × 2.5 m room, and the index of voxel [0,0,0].
 
@@ -28,25 +84,9 @@ def hospital_room_voxels() -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]
     corner = (-4, -4, -1)              # voxel index of element [0, 0, 0]: x, y from -0.2 m, z from -0.05 m
     occupied = np.zeros((nx, ny, nz), dtype=bool)
 
-    def box(x0, x1, y0, y1, z0, z1):
-        """Mark the box [x0,x1)×[y0,y1)×[z0,z1) metres (room frame) occupied."""
-        def index(value, axis):
-            return int(round(value / RESOLUTION)) - corner[axis]
-        occupied[index(x0, 0):index(x1, 0), index(y0, 1):index(y1, 1), index(z0, 2):index(z1, 2)] = True
-
-    box(-0.2, 8.2, -0.2, 6.2, -0.05, 0.0)        # floor
-    box(-0.2, 0.0, -0.2, 6.2, 0.0, 2.55)         # west wall
-    box(8.0, 8.2, -0.2, 6.2, 0.0, 2.55)          # east wall
-    box(-0.2, 3.5, -0.2, 0.0, 0.0, 2.55)         # south wall, west of the door
-    box(4.5, 8.2, -0.2, 0.0, 0.0, 2.55)          # south wall, east of the door
-    box(3.5, 4.5, -0.2, 0.0, 2.1, 2.55)          # above the door
-    box(-0.2, 8.2, 6.0, 6.2, 0.0, 2.55)          # north wall
-    box(0.3, 2.3, 4.6, 5.6, 0.0, 0.55)           # bed
-    box(0.3, 0.5, 5.6, 5.8, 0.0, 1.0)            # bed's headboard
-    for x, y in ((5.0, 2.0), (6.15, 2.0), (5.0, 2.75), (6.15, 2.75)):
-        box(x, x + 0.05, y, y + 0.05, 0.0, 0.70)  # table legs
-    box(5.0, 6.2, 2.0, 2.8, 0.70, 0.75)          # table top
-    box(7.3, 7.9, 4.8, 5.8, 0.0, 1.8)            # cabinet
+    for x0, x1, y0, y1, z0, z1 in HOSPITAL_ROOM_BOXES:
+        occupied[_index(x0, 0, corner):_index(x1, 0, corner), _index(y0, 1, corner):_index(y1, 1, corner),
+                 _index(z0, 2, corner):_index(z1, 2, corner)] = True
 
     inside = np.zeros_like(occupied)
     inside[4:164, 4:124, 1:52] = True           # the room's air, 0 m to 2.55 m

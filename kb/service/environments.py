@@ -10,7 +10,7 @@ and the environment graph and its revision's graph are committed in one transact
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
@@ -127,15 +127,20 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
 
 
 def add_octomap_revision(knowledge_base: KnowledgeBase, uid: str, octomap: bytes,
-                         octomap_name: str | None = None) -> dict:
+                         octomap_name: str | None = None,
+                         provenance: Callable[[URIRef], list[Triple]] | None = None) -> dict:
     """Upload a new OctoMap for environment ``uid`` and make it the current one.
 
     Maps made from earlier revisions stay, linked to the revision they came from.
+    ``provenance``, given the new revision's IRI, returns triples that say how it was
+    made (scans inserted, say); they go into the revision's graph.
     """
     environment = URIRef(knowledge_base.iri("environments", uid))
     environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
     decoded = _decode_octomap(knowledge_base, octomap)
     revision, revision_triples = _octomap_revision(knowledge_base, environment, octomap, octomap_name, decoded)
+    if provenance is not None:
+        revision_triples += provenance(revision)
     with knowledge_base.writing:  # read, edit and write the environment graph as one step
         current = list(knowledge_base.run("graph", graph=environment))
         triples = [t for t in current if not (t[0] == environment and t[1] == RE.currentOctoMap)]

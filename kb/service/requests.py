@@ -284,7 +284,7 @@ class MapService:
         return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]
 
     def _make(self, planned: _Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
-        octomap = self._octomap(octomap_record)
+        octomap = self.octomap(octomap_record)
         threshold = self.kb.settings.occupancy_threshold
         grid = project_layers(octomap, planned.first_layer, planned.last_layer, threshold)
         iri = URIRef(self.kb.iri("maps", planned.map_id))
@@ -317,7 +317,7 @@ class MapService:
             triples.append((iri, RE.groundClearance, double(self.kb.settings.ground_clearance)))
         self.kb.store.replace_graph(str(iri), triples)
 
-    def _octomap(self, record: MapRecord) -> OctoMap:
+    def octomap(self, record: MapRecord) -> OctoMap:
         """The decoded OctoMap of a revision (the last few are kept decoded)."""
         sha = record.files[_octomap_role(record)].sha256
         with self._octomaps_lock:
