@@ -85,8 +85,9 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     Raises
     ------
     BadInput
-        A bad uid, floor height, OctoMap or description (the message says which and why),
-        or neither an OctoMap nor a description.
+        A bad uid, floor height, OctoMap or description (the message says which and why).
+        An environment may have neither yet: its OctoMap can come later, from an upload or
+        from scans.
     PayloadTooLarge
         A file over the upload limit.
     Conflict
@@ -94,9 +95,6 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     """
     check_uid(uid, "environment uid")
     height = check_floor_height(floor_height)
-    if octomap is None and description is None:
-        raise BadInput("an environment needs an OctoMap file, a description, or both",
-                       code="missing_file")
     decoded = _decode_octomap(knowledge_base, octomap) if octomap is not None else None
     described = None
     if description is not None:
