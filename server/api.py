@@ -8,6 +8,7 @@ reads, and map requests that only name stored resources, are public.
 from __future__ import annotations
 
 import functools
+import gzip
 import json
 
 from flask import Blueprint, Response, jsonify, request, url_for
@@ -19,6 +20,7 @@ from kb.errors import BadInput, UnsupportedMediaType
 from kb.mapping.scans import SensorModel
 from kb.service.maps import map_file, read_map
 from kb.service.scans import ScanFile, insert_environment_scans
+from kb.service.voxels import voxel_views
 from kb.service.robots import list_robots, register_robot, robot_record
 from kb.service.requests import MapRequest, map_service
 from server.app import current_kb
@@ -198,6 +200,25 @@ def map_request():
 def map_metadata(map_id: str):
     record = read_map(current_kb(), map_id)
     return _turtle(record.iri) if _turtle_wanted() else jsonify(record.to_json(current_kb()))
+
+
+@api.get("/maps/<map_id>/voxels")
+def map_voxels(map_id: str):
+    """The boxes a 3D view draws (binary, see kb.mapping.voxels), gzipped."""
+    answer = voxel_views(current_kb()).answer(map_id, request.args.get("max_boxes"),
+                                                request.args.get("free") in ("1", "true"))
+    if request.if_none_match.contains(answer.etag):
+        return _not_modified(answer.etag)
+    if "gzip" in request.accept_encodings:
+        response = Response(answer.gzipped, mimetype="application/octet-stream")
+        response.headers["Content-Encoding"] = "gzip"
+    else:
+        response = Response(gzip.decompress(answer.gzipped), mimetype="application/octet-stream")
+    response.headers["Vary"] = "Accept-Encoding"
+    response.set_etag(answer.etag)
+    response.headers["Cache-Control"] = IMMUTABLE
+    response.headers["X-Voxel-Depth"] = str(answer.depth)
+    return response
 
 
 @api.get("/maps/<map_id>.<role>")

@@ -158,6 +158,25 @@ def openapi_document() -> dict:
                 "parameters": [_path_uid("map_id")],
                 "responses": {"200": {"description": "The map", "content": _RESOURCE},
                               "400": _ERROR, "404": _ERROR}}},
+            "/api/maps/{map_id}/voxels": {"get": {
+                "summary": "The boxes a 3D view draws of a map's OctoMap (an OctoMap revision, or the "
+                           "one a 2D map was cut from), binary and gzipped",
+                "description": "Little-endian: b'RVX1', uint32 occupied boxes, uint32 free boxes, uint32 "
+                               "depth of the cut, uint32 flags (1 = colours follow), float32 resolution, "
+                               "float32[3] lower and float32[3] upper corner of all leaves; then per box "
+                               "float32 centre x, y, z and edge (metres), occupied boxes first; then "
+                               "uint8 r, g, b per occupied box for colour maps, padded to 4 bytes. The "
+                               "cut is the deepest whose occupied boxes fit max_boxes (default 30000); "
+                               "deeper leaves are drawn as their ancestor, occupied if any leaf below is.",
+                "parameters": [_path_uid("map_id"),
+                               {"name": "max_boxes", "in": "query", "required": False,
+                                "schema": {"type": "integer", "minimum": 1, "maximum": 4000000}},
+                               {"name": "free", "in": "query", "required": False,
+                                "schema": {"type": "string", "enum": ["0", "1"]}}],
+                "responses": {"200": {"description": "The boxes",
+                                      "content": {"application/octet-stream": {"schema": _FILE}}},
+                              "304": {"description": "Not modified (If-None-Match)"},
+                              "400": _ERROR, "404": _ERROR}}},
             "/api/maps/{map_id}.{role}": {"get": {
                 "summary": "A map's file: pgm, yaml, png, zip (YAML + image), bt or ot",
                 "parameters": [_path_uid("map_id"),

@@ -7,11 +7,12 @@ from rdflib import URIRef
 from rdflib.namespace import RDFS
 
 from kb.service.environments import environment_record, list_environments
-from kb.errors import BadInput, RoboEarthError
+from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.mapping.grid import difference_png, read_map_server
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, robot_record
 from kb.service.requests import MapRequest, map_service
+from kb.service.voxels import octomap_record_of
 from kb.vocab import PREFIXES
 from server.app import current_kb
 
@@ -47,7 +48,10 @@ def environments():
 def environment(uid: str):
     record = environment_record(current_kb(), uid)
     extent = record["octomap"]["parameters"].get("extent") if record["octomap"] else None
-    return render_template("environment.html", record=record, extent=extent, turtle=current_kb().graph_turtle(record["iri"]))
+    view = {"voxels": url_for("api.map_voxels", map_id=record["octomap"]["id"]), "slabs": []} \
+        if record["octomap"] else None
+    return render_template("environment.html", record=record, extent=extent, view=view,
+                           turtle=current_kb().graph_turtle(record["iri"]))
 
 
 @ui.get("/robots")
@@ -74,7 +78,26 @@ def map_page(map_id: str):
     agent = next((str(o) for s, p, o in knowledge_base.run("map-provenance", map=URIRef(record.iri))
                   if p == RDFS.label), None)
     return render_template("map.html", record=record.to_json(knowledge_base),
-                           provenance={"derived_from": derived, "agent": agent})
+                           provenance={"derived_from": derived, "agent": agent},
+                           view=_view3d(knowledge_base, record))
+
+
+def _view3d(knowledge_base, record) -> dict | None:
+    """What the 3D view of a map page draws: its OctoMap, and for a generated map the
+    slab of heights it was cut from (the laser's layer, or the body's band)."""
+    try:
+        octomap_record_of(knowledge_base, record)
+    except NotFound:
+        return None
+    slabs = []
+    if record.kind in ("localization", "navigation") and "min_z" in record.parameters:
+        robots = [knowledge_base.uid_of(robot, "robots") or robot for robot in record.robots]
+        what = "laser plane" if record.kind == "localization" else "body band"
+        slabs.append({"kind": record.kind, "min_z": record.parameters["min_z"],
+                      "max_z": record.parameters["max_z"], "robots": robots,
+                      "label": f"The {what} of {', '.join(robots) or 'the robots served'}: "
+                               f"{record.parameters['min_z']:.3f} to {record.parameters['max_z']:.3f} m"})
+    return {"voxels": url_for("api.map_voxels", map_id=record.id), "slabs": slabs}
 
 
 @ui.route("/request", methods=["GET", "POST"])

@@ -252,7 +252,7 @@ def _morton_codes(keys):
 
 
 @kernel
-def _morton_keys(codes):
+def morton_keys(codes):
     """Inverse of :func:`_morton_codes`: (n, 3) int32 keys."""
     out = np.empty((codes.shape[0], 3), np.int32)
     for i in range(codes.shape[0]):
@@ -811,7 +811,7 @@ def _collapse(resolution: float, level_codes: list[list[np.ndarray]],
     depth = np.concatenate(out_depth)
     order = np.argsort(codes, kind="stable")
     codes, depth = codes[order], depth[order]
-    origin = _morton_keys(codes).astype(np.int64) - KEY_OFFSET
+    origin = morton_keys(codes).astype(np.int64) - KEY_OFFSET
     return OctoMap(resolution, "OcTree", origin, np.int64(1) << (TREE_DEPTH - depth),
                    np.concatenate(out_values)[order])
 
