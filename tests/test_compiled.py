@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from kb.compiled import kernel
+from kb.compiled import inline, kernel
 
 
 def test_kernel_compiles_on_first_call():
@@ -48,3 +48,21 @@ def test_importing_the_numeric_modules_does_not_import_numba():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=REPOSITORY, check=True)
     assert done.stdout.strip() == "False"
+
+
+@inline
+def _square(value):
+    return value * value
+
+
+@kernel
+def _sum_of_squares(values):
+    total = 0
+    for value in values:
+        total += _square(value)
+    return total
+
+
+def test_an_inline_helper_is_compiled_into_the_kernel_and_stays_plain_python():
+    assert _sum_of_squares(np.arange(4)) == 14
+    assert _square(3) == 9 and not hasattr(_square, "py_func")  # the module keeps the function

@@ -92,6 +92,17 @@ def test_scans_over_http_make_octomaps_tree_and_the_maps_follow(data, token):
                                    max_range=3.5,
                                    model=type("Model", (), {k: float(v) for k, v in model.items()}))
         assert_same_leaves(current_octomap(server, "sphere")[0], tree_leaves(tree))
+        # Sent again: one hit or miss already reaches this model's bounds, so every leaf
+        # stays at a clamping threshold, as in octomap's tree inserted twice.
+        status, body = send_scans(server, "sphere", [("scan", ("spherical_scan.graph", graph))],
+                                  {"max_range": "3.5", **model}, token)
+        assert status == 201, body
+        twice = current_octomap(server, "sphere")[0]
+        tree = inserted_by_octomap([(scan.points, (*scan.translation.tolist(), 0, 0, 0))], 0.1,
+                                   max_range=3.5, tree=tree)
+        assert_same_leaves(twice, tree_leaves(tree))
+        bounds = {float(np.float32(np.log(p / (1 - p)))) for p in (0.2, 0.9)}
+        assert set(twice.log_odds.tolist()) <= bounds
 
 
 def test_scan_uploads_are_checked(data, token):

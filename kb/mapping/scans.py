@@ -240,7 +240,7 @@ def _transform(points, q, t, out):
 
 
 @kernel
-def _morton_codes(keys):
+def morton_codes(keys):
     """Morton code of each row of int keys (n, 3), x in the lowest bit."""
     out = np.empty(keys.shape[0], np.int64)
     for i in range(keys.shape[0]):
@@ -253,7 +253,7 @@ def _morton_codes(keys):
 
 @kernel
 def morton_keys(codes):
-    """Inverse of :func:`_morton_codes`: (n, 3) int32 keys."""
+    """Inverse of :func:`morton_codes`: (n, 3) int32 keys."""
     out = np.empty((codes.shape[0], 3), np.int32)
     for i in range(codes.shape[0]):
         for axis in range(3):
@@ -639,7 +639,7 @@ def _empty_tree(resolution: float) -> OctoMap:
 
 def leaf_codes(octomap: OctoMap) -> tuple[np.ndarray, np.ndarray]:
     """Morton code of each leaf's lower corner voxel and its depth (0 root .. 16 voxel)."""
-    codes = _morton_codes(octomap.origin.astype(np.int64) + KEY_OFFSET)
+    codes = morton_codes(octomap.origin.astype(np.int64) + KEY_OFFSET)
     depth = TREE_DEPTH - np.log2(octomap.size).round().astype(np.int64)
     return codes, depth
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from kb.errors import BadInput
 from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH, OctoMap
-from kb.mapping.scans import leaf_codes, morton_keys
+from kb.mapping.scans import morton_codes, morton_keys
 
 MAGIC = b"RVX1"
 _HEADER = struct.Struct("<4sIIIIf3f3f")
@@ -77,22 +77,18 @@ def voxel_cut(octomap: OctoMap, max_boxes: int, *, free: bool = False,
         empty = np.zeros(3, np.float32)
         return VoxelCut(TREE_DEPTH, resolution, 0, np.zeros((0, 4), np.float32), None, empty, empty)
     low, high = octomap.extent()
-    codes, depth = leaf_codes(octomap)
     occupied = octomap.occupied(threshold)
-    order = np.argsort(codes, kind="stable")
-    codes, depth, occupied = codes[order], depth[order], occupied[order]
-    color = octomap.color[order] if octomap.color is not None else None
-
+    codes, depth, color = _sorted_leaves(octomap, occupied)
     chosen = 1
     for cut in range(TREE_DEPTH, 0, -1):
-        if _count(codes[occupied], depth[occupied], cut) <= max_boxes:
+        if _count(codes, depth, cut) <= max_boxes:
             chosen = cut
             break
-    occupied_boxes, occupied_color = _boxes(codes[occupied], depth[occupied], chosen,
-                                            None if color is None else color[occupied])
+    occupied_boxes, occupied_color = _boxes(codes, depth, chosen, color)
     parts = [occupied_boxes]
     if free:
-        free_boxes, _ = _boxes(codes[~occupied], depth[~occupied], chosen, None)
+        free_codes, free_depth, _ = _sorted_leaves(octomap, ~occupied)
+        free_boxes, _ = _boxes(free_codes, free_depth, chosen, None)
         # A free box of the cut that also holds an occupied leaf is drawn occupied only.
         parts.append(free_boxes[~_inside_any(free_boxes, occupied_boxes)])
     boxes = np.concatenate(parts)
@@ -100,6 +96,20 @@ def voxel_cut(octomap: OctoMap, max_boxes: int, *, free: bool = False,
     boxes[:, 3] *= resolution
     return VoxelCut(chosen, resolution, occupied_boxes.shape[0], boxes.astype(np.float32),
                     occupied_color, np.asarray(low, np.float32), np.asarray(high, np.float32))
+
+
+def _sorted_leaves(octomap: OctoMap, chosen: np.ndarray):
+    """Morton codes, depths (and colours) of the chosen leaves, in code order (the
+    decoder's depth-first order already is; other tables are sorted)."""
+    index = np.flatnonzero(chosen)
+    codes = morton_codes(octomap.origin[index].astype(np.int64) + KEY_OFFSET)
+    depth = TREE_DEPTH - np.log2(octomap.size[index]).astype(np.int64)
+    color = octomap.color[index] if octomap.color is not None else None
+    if codes.size > 1 and (codes[1:] < codes[:-1]).any():
+        order = np.argsort(codes, kind="stable")
+        codes, depth = codes[order], depth[order]
+        color = color[order] if color is not None else None
+    return codes, depth, color
 
 
 def _count(codes: np.ndarray, depth: np.ndarray, cut: int) -> int:
