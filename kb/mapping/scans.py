@@ -34,7 +34,7 @@ Rx(roll)`` (``Quaternion(roll, pitch, yaw)``).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
