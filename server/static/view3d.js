@@ -89,7 +89,7 @@ async function start(root) {
   hook.webgl = true;
   const url = root.dataset.voxels;
   const slabs = JSON.parse(root.dataset.slabs || "[]");
-  const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
+  const renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
   renderer.setPixelRatio(window.devicePixelRatio || 1);
   renderer.setClearColor(BACKGROUND);
   const scene = new THREE.Scene();
@@ -102,7 +102,10 @@ async function start(root) {
   const controls = new OrbitControls(camera, canvas);
   controls.screenSpacePanning = true;
 
-  const voxels = await fetchVoxels(url, COARSE_BOXES, false);
+  // The page's inline script has asked for the coarse cut already (same URL and budget).
+  const voxels = window.roboearthFirstVoxels
+    ? parseVoxels(await window.roboearthFirstVoxels)
+    : await fetchVoxels(url, COARSE_BOXES, false);
   const centre = voxels.low.map((v, i) => (v + voxels.high[i]) / 2);
   const radius = Math.max(0.5, Math.hypot(...voxels.high.map((v, i) => v - voxels.low[i])) / 2);
   camera.position.set(centre[0] - radius * 1.1, centre[1] - radius * 1.3, centre[2] + radius * 1.0);
