@@ -89,6 +89,15 @@ SETTINGS: tuple[Setting, ...] = (
             "0.1 s); 0 for no limit.", _non_negative_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
+    Setting("package_max_files", 10_000,
+            "Most entries an uploaded description package ZIP may hold.", _positive_int),
+    Setting("package_max_bytes", 256 * 1024 * 1024,
+            "Most bytes an uploaded description package ZIP may inflate to, all entries together.",
+            _positive_int),
+    Setting("package_max_ratio", 100.0,
+            "Most times an uploaded description package ZIP (or one of its entries over 1 MiB) may "
+            "inflate its compressed size: ZIP bombs are refused before they are inflated.",
+            _positive_float),
     Setting("occupancy_threshold", 0.5,
             "Occupancy probability at or above which an OctoMap leaf is occupied "
             "(octomap's isNodeOccupied uses 0.5).", _probability),

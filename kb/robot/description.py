@@ -9,19 +9,23 @@ bounding box at a joint state. Nothing here touches the store.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+import tempfile
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from kb.errors import BadInput, PayloadTooLarge
 from kb.robot import kinematics
 from kb.robot.model import RobotModel
+from kb.robot.packages import PackageLimits, PackageTree, extract_package_zip, is_zip
 from kb.robot.srdl import model_from_srdl, parse_srdl
-from kb.robot.urdf import read_urdf
+from kb.robot.urdf import find_mesh, read_urdf
+from kb.robot.xacro_expansion import expand_xacro, is_xacro
 from kb.settings import Settings
 
 __all__ = ["LaserInfo", "RobotInfo", "checked_description", "description_format",
-           "document_base_iri", "read_robot_description", "robot_info"]
+           "document_base_iri", "read_robot_description", "read_description_tree", "robot_info",
+           "enclosing_package"]
 
 
 @dataclass(frozen=True)
@@ -45,12 +49,19 @@ class RobotInfo:
     bounding_box_min: tuple[float, float, float]
     bounding_box_max: tuple[float, float, float]
     warnings: list[str] = field(default_factory=list)
+    #: Every link the base laser choice considered, with why it was taken or left.
+    laser_candidates: tuple[kinematics.LaserCandidate, ...] = ()
 
     def to_json(self) -> dict:
         """DESIGN.md's ``robot-info --json`` object."""
         return {"robot": self.robot,
                 "laser": {"link": self.laser.link, "iri": self.laser.iri, "height": self.laser.height},
                 "bounding_box": {"min": list(self.bounding_box_min), "max": list(self.bounding_box_max)}}
+
+    def notes_json(self) -> dict:
+        """What the choice considered and what reading noted: ``laser_candidates``, ``warnings``."""
+        return {"laser_candidates": [candidate.to_json() for candidate in self.laser_candidates],
+                "warnings": list(self.warnings)}
 
 
 # -- reading ------------------------------------------------------------------------------
@@ -114,32 +125,52 @@ def document_base_iri(filename: str | None, default_stem: str) -> str:
 def read_robot_description(data: bytes, filename: str | None = None, *, base_iri: str | None = None,
                            source: Path | None = None,
                            package_paths: Mapping[str, Path] | None = None,
-                           max_bytes: int | None = None) -> RobotModel:
-    """Read a URDF or an SRDL (RDF/XML or Turtle) into a validated robot model with its SRDL.
+                           max_bytes: int | None = None, top_file: str | None = None,
+                           xacro_arguments: Mapping[str, str] | None = None,
+                           limits: PackageLimits | None = None) -> RobotModel:
+    """Read a URDF, a xacro, a ZIP of description packages or an SRDL (RDF/XML or Turtle)
+    into a validated robot model with its SRDL.
 
     Parameters
     ----------
     data:
         The description's bytes (untrusted).
     filename:
-        Its name, if any: only used to name the SRDL base IRI when the document has none.
+        Its name, if any: names the SRDL base IRI when the document has none, and a name
+        ending ``.xacro`` marks a xacro file.
     base_iri:
         For a URDF: the namespace of its SRDL individuals; for an SRDL: the base of its
         relative IRIs.
     source, package_paths:
-        Where a URDF was read from and ``package://`` folders, to find mesh files
-        (command line only; an upload never touches the file system).
+        Where a URDF or xacro was read from and ``package://`` / ``$(find)`` folders
+        (command line only; an upload never touches the file system outside its own ZIP).
     max_bytes:
-        Largest accepted description (default: the ``max_upload_bytes`` setting's default).
+        Largest accepted description, and largest expanded xacro (default: the
+        ``max_upload_bytes`` setting's default).
+    top_file, xacro_arguments, limits:
+        For a ZIP: the path of the top file inside it, the xacro ``name:=value``
+        arguments, and the caps on the ZIP (:class:`~kb.robot.packages.PackageLimits`).
 
     Raises
     ------
     PayloadTooLarge
-        ``data`` is larger than ``max_bytes``.
+        ``data`` is larger than ``max_bytes``, or a ZIP passes a cap (named).
     BadInput
-        It cannot be read, declares unsafe XML entities, or is not one valid robot.
+        It cannot be read, declares unsafe XML entities, a xacro or ZIP is refused (the
+        message names the include, the substitution or the cap), or it is not one valid robot.
     """
     data = checked_description(data, max_bytes)
+    limit = len(data) if max_bytes is None else max_bytes
+    if is_zip(data):
+        with tempfile.TemporaryDirectory(prefix="roboearth-package-") as folder:
+            tree = extract_package_zip(data, Path(folder), limits or PackageLimits())
+            return read_description_tree(tree, top_file, xacro_arguments=xacro_arguments,
+                                         base_iri=base_iri, max_bytes=max(limit, 1 << 26))
+    if is_xacro(filename):
+        data, meshes = _expanded_single_xacro(data, filename, source, package_paths, xacro_arguments,
+                                              max(limit, 1 << 26))
+        if description_format(data) == "urdf":
+            return read_urdf(data, base_iri=base_iri, meshes=meshes)
     kind = description_format(data)
     if kind == "urdf":
         return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri)
@@ -148,8 +179,72 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
     return model_from_srdl(triples, warnings=warnings)
 
 
+def read_description_tree(tree: PackageTree, top_file: str | None, *,
+                          xacro_arguments: Mapping[str, str] | None = None,
+                          base_iri: str | None = None, max_bytes: int = 1 << 26) -> RobotModel:
+    """Read the description whose top file is ``top_file`` in a tree of packages (a folder on
+    the command line, an extracted ZIP): xacro expanded with the tree's packages, meshes
+    found in the tree.
+
+    ``top_file`` may be left out when the tree holds one ``.urdf`` or ``.urdf.xacro`` file.
+
+    Raises
+    ------
+    BadInput
+        No such top file (the message lists the tree's description files), or what
+        :func:`read_robot_description` refuses.
+    """
+    if top_file is None:
+        tops = sorted(p for p in tree.root.rglob("*") if p.is_file()
+                      and p.name.lower().endswith((".urdf", ".urdf.xacro")))
+        if len(tops) != 1:
+            listed = ", ".join(str(p.relative_to(tree.root)) for p in tops[:20]) or "none"
+            raise BadInput(f"name the package's top file (\"file\" / --file); its URDF and xacro files "
+                           f"are: {listed}", code="package_file_missing")
+        top = tops[0]
+    else:
+        top = tree.file(top_file)
+    data = checked_description(top.read_bytes(), max_bytes)
+    if is_xacro(top.name):
+        data = expand_xacro(top, packages=tree.packages, arguments=xacro_arguments,
+                            confine=[tree.root] if tree.confined else None, max_bytes=max_bytes)
+    if description_format(data) != "urdf":
+        triples, warnings = parse_srdl(data, description_format(data),
+                                       base_iri=base_iri or document_base_iri(top.name, "robot"),
+                                       max_bytes=len(data))
+        return model_from_srdl(triples, warnings=warnings)
+    return read_urdf(data, base_iri=base_iri, meshes=lambda filename: tree.find_mesh(filename, top))
+
+
+def enclosing_package(path: Path) -> dict[str, Path]:
+    """The ROS package a file lies in (the nearest folder above it with a ``package.xml``),
+    by name; empty if none."""
+    for folder in Path(path).resolve().parents:
+        if (folder / "package.xml").is_file():
+            return dict(PackageTree.from_folder(folder).packages)
+    return {}
+
+
+def _expanded_single_xacro(data: bytes, filename: str | None, source: Path | None,
+                           package_paths: Mapping[str, Path] | None,
+                           arguments: Mapping[str, str] | None,
+                           max_bytes: int) -> tuple[bytes, Callable[[str], Path | None] | None]:
+    """A lone xacro file expanded: on the command line with its package and ``package_paths``,
+    uploaded with nothing but itself (an include then says to upload the package ZIP)."""
+    if source is not None:
+        packages = {**enclosing_package(source), **{k: Path(v) for k, v in (package_paths or {}).items()}}
+        urdf = expand_xacro(Path(source), packages=packages, arguments=arguments, max_bytes=max_bytes)
+        return urdf, lambda mesh: find_mesh(mesh, Path(source), packages)
+    with tempfile.TemporaryDirectory(prefix="roboearth-xacro-") as folder:
+        top = Path(folder) / "robot.urdf.xacro"
+        top.write_bytes(data)
+        return expand_xacro(top, packages={}, arguments=arguments, confine=[Path(folder)],
+                            max_bytes=max_bytes), None
+
+
 def robot_info(model: RobotModel, *, laser: str | None = None,
-               joint_positions: Mapping[str, float] | None = None) -> RobotInfo:
+               joint_positions: Mapping[str, float] | None = None,
+               same_layer: Callable[[float, float], bool] | None = None) -> RobotInfo:
     """The base laser and the bounding box of ``model`` at ``joint_positions`` (others at 0).
 
     Parameters
@@ -158,6 +253,9 @@ def robot_info(model: RobotModel, *, laser: str | None = None,
         The laser's link name or IRI; chosen by :func:`kb.robot.kinematics.choose_base_laser` if omitted.
     joint_positions:
         Joint name -> position (radians or metres).
+    same_layer:
+        Whether two heights fall in one voxel layer of the environment at hand: candidates
+        at different heights in one layer are then not ambiguous.
 
     Raises
     ------
@@ -170,9 +268,10 @@ def robot_info(model: RobotModel, *, laser: str | None = None,
     if laser is not None:
         link = kinematics.find_link(model, str(laser))
         height = float(kinematics.link_pose(model, link, positions)[2, 3])
+        candidates = (kinematics.LaserCandidate(link, round(height, 9), True, "named by the request"),)
     else:
-        choice = kinematics.choose_base_laser(model, positions)
-        link, height = choice.link, choice.height
+        choice = kinematics.choose_base_laser(model, positions, same_layer=same_layer)
+        link, height, candidates = choice.link, choice.height, choice.candidates
         warnings.extend(choice.warnings)
     box = kinematics.bounding_box(model, positions)
     if box.unknown:
@@ -181,4 +280,4 @@ def robot_info(model: RobotModel, *, laser: str | None = None,
                         "the bounding box counts only their frames")
     return RobotInfo(model.robot_iri, LaserInfo(link, model.links[link].iri or "", round(height, 9)),
                      tuple(round(v, 9) for v in box.minimum), tuple(round(v, 9) for v in box.maximum),
-                     warnings)
+                     warnings, candidates)

@@ -7,7 +7,8 @@ URDF (:mod:`kb.robot.urdf`) and SRDL (:mod:`kb.robot.srdl`) both produce a :clas
 - a joint's ``origin`` is the 4x4 homogeneous transform from its parent link's frame to
   the joint frame (= its child link's frame at position 0), as URDF's ``<origin>``;
 - a shape's ``origin`` places it in its link's frame; its ``box_min``/``box_max`` are its
-  axis-aligned box in its own frame, or ``None`` when unknown (a mesh file not found).
+  axis-aligned box in its own frame, or ``None`` when unknown (a mesh file not found);
+  a mesh's ``points`` are its distinct vertices in that frame, scaled, when they were read.
 """
 
 from __future__ import annotations
@@ -39,6 +40,14 @@ class Shape:
     box_min: np.ndarray | None = None
     box_max: np.ndarray | None = None
     iri: str | None = None
+    #: A mesh's vertices in the shape's frame, metres, ``(N, 3)``; ``None`` if not read.
+    points: np.ndarray | None = None
+
+
+#: What a link's sensor evidence says it is (:attr:`Link.sensor`): a planar laser scanner,
+#: a range sensor (sonar, infrared, time of flight: one distance, never a base laser), or
+#: a depth camera (whose virtual laser frame stands in only where no real scanner exists).
+SENSOR_KINDS = ("scanner", "range", "depth_camera")
 
 
 @dataclass
@@ -48,6 +57,10 @@ class Link:
     #: Evidence that this link is a laser scanner (an SRDL laser class, a Gazebo ray sensor).
     is_laser: bool = False
     iri: str | None = None
+    #: One of :data:`SENSOR_KINDS` when a sensor element or class says so, else ``None``.
+    sensor: str | None = None
+    #: What the evidence is, for the candidate list ("Gazebo ray sensor, 360 samples over 360°").
+    sensor_note: str = ""
 
 
 @dataclass

@@ -237,6 +237,7 @@ def model_from_srdl(triples: list, *, warnings: list[str] | None = None) -> Robo
         if name in links:
             raise BadInput(f"two links are named {name!r} ({links[name].iri} and {node})", code="bad_srdl")
         link = Link(name, iri=str(node), is_laser=any(c in lasers for c in types.get(node, ())))
+        _sensor(index, node, link)
         link.shapes = _shapes(index, node, name, warnings)
         links[name] = link
         link_name[node] = name
@@ -329,6 +330,20 @@ def _robot_individual(index, types, joint_nodes, link_nodes, name_of) -> tuple[s
     return str(node), str(labels[0]) if labels else name_of(node)
 
 
+def _sensor(index, node, link: Link) -> None:
+    """The sensor urdf2srdl recorded on a link (``re:RangeSensor``, ``re:DepthCamera``, a
+    Gazebo scanner's ``re:sensorEvidence``)."""
+    classes = index[RDF.type].get(node, ())
+    evidence = index[RE.sensorEvidence].get(node)
+    note = str(evidence[0]) if evidence else ""
+    if RE.RangeSensor in classes:
+        link.sensor, link.sensor_note, link.is_laser = "range", note or "typed re:RangeSensor", False
+    elif RE.DepthCamera in classes:
+        link.sensor, link.sensor_note = "depth_camera", note or "typed re:DepthCamera"
+    elif link.is_laser and note:
+        link.sensor, link.sensor_note = "scanner", note
+
+
 def _shapes(index, node, link: str, warnings: list[str]) -> list[Shape]:
     shapes = []
     for shape_node in index[RE.collisionShape].get(node, []):
@@ -344,6 +359,7 @@ def _shapes(index, node, link: str, warnings: list[str]) -> list[Shape]:
                   for end in ("min", "max") for axis in "XYZ"]
         if all(value is not None for value in bounds):
             shape.box_min, shape.box_max = np.array(bounds[:3]), np.array(bounds[3:])
+            shape.points = _vertices(index, shape_node, where)
         else:
             size = _primitive_size(index, shape_node, kind, where)
             box = shape_box(kind, size) if size is not None else None
@@ -365,6 +381,20 @@ def _shapes(index, node, link: str, warnings: list[str]) -> list[Shape]:
         # KnowRob gives no mesh extents: unknown, reported once by robot_info.
         shapes.append(Shape("mesh", np.eye(4), mesh=str(meshes[0])))
     return shapes
+
+
+def _vertices(index, node, where: str) -> np.ndarray | None:
+    """A mesh's ``re:meshVertices``, or ``None`` (not stored, or not x y z triples of numbers)."""
+    values = index[RE.meshVertices].get(node)
+    if not values:
+        return None
+    try:
+        numbers = np.array(str(values[0]).split(), dtype=float)
+    except ValueError:
+        return None
+    if len(numbers) == 0 or len(numbers) % 3 or not np.isfinite(numbers).all():
+        return None
+    return numbers.reshape(-1, 3)
 
 
 def _primitive_size(index, node, kind, where):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import re
 import urllib.parse
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, XSD
 
 from kb.errors import BadInput
+from kb.robot.meshes import MeshUnreadable, distinct_vertices, read_mesh_vertices
 from kb.robot.model import JOINT_TYPES, Joint, Link, RobotModel, Shape, shape_box, transform
 from kb.literals import double
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
@@ -38,8 +39,22 @@ JOINT_CLASSES = {
     "floating": SRDL2_COMP.FloatingUrdfJoint,
     "planar": SRDL2_COMP.PlanarUrdfJoint,
 }
-#: Gazebo sensor types that are laser scanners (``<gazebo reference=...><sensor type=...>``).
-_LASER_SENSOR_TYPES = {"ray", "gpu_ray", "lidar", "gpu_lidar"}
+#: Gazebo sensor types that cast rays (``<gazebo reference=...><sensor type=...>``): scanners
+#: when they sweep many samples over a wide angle, range sensors when they cast one or a few.
+_RAY_SENSOR_TYPES = {"ray", "gpu_ray", "lidar", "gpu_lidar"}
+#: Gazebo sensor types that measure one distance.
+_RANGE_SENSOR_TYPES = {"sonar", "range"}
+#: Gazebo sensor types of depth cameras (whose laser frames are virtual).
+_DEPTH_SENSOR_TYPES = {"depth", "depth_camera", "rgbd_camera", "rgbd", "openni"}
+#: A ray sensor with fewer horizontal samples than this, or over an angle narrower than
+#: :data:`NARROW_ANGLE` radians, is a range sensor (Gazebo models sonars as ``ray`` sensors:
+#: 1 to 10 samples over a few degrees; a planar scanner sweeps hundreds over 90 to 360 degrees).
+MIN_SCANNER_SAMPLES = 10
+NARROW_ANGLE = math.radians(30)
+#: Mesh vertices kept per shape in the SRDL (``re:meshVertices``); beyond, only its box.
+MAX_STORED_VERTICES = 2048
+#: Finds a mesh reference's file (``package://...`` or a path), or ``None``.
+MeshResolver = Callable[[str], Path | None]
 # Stricter than kinematics.LASER_NAME on purpose: this one types a link as a laser scanner
 # in the SRDL, where an IR "range" sensor or a laser's mount would be a false statement;
 # that one only picks candidates for the base laser, which the other rules then narrow.
@@ -48,7 +63,7 @@ _LASER_NAME = re.compile(r"laser|lidar|hokuyo|sick|scan", re.IGNORECASE)
 
 def read_urdf(data: bytes, *, source: Path | None = None,
               package_paths: Mapping[str, Path] | None = None,
-              base_iri: str | None = None) -> RobotModel:
+              base_iri: str | None = None, meshes: MeshResolver | None = None) -> RobotModel:
     """Read a URDF document into a validated robot model with its SRDL.
 
     Parameters
@@ -62,6 +77,9 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         ``package://NAME/...`` -> the folder of package NAME.
     base_iri:
         Namespace of the SRDL individuals (default ``http://knowrob.org/kb/NAME.owl#``).
+    meshes:
+        Finds mesh files instead of ``source`` and ``package_paths`` (an uploaded package's
+        files, :func:`kb.robot.packages.PackageTree.find_mesh`).
 
     Raises
     ------
@@ -73,6 +91,9 @@ def read_urdf(data: bytes, *, source: Path | None = None,
     name = root.get("name") or "robot"
     warnings: list[str] = []
     unreadable: list[str] = []
+    if meshes is None and (source is not None or package_paths):
+        def meshes(filename: str) -> Path | None:
+            return find_mesh(filename, source, package_paths or {})
 
     links: dict[str, Link] = {}
     for element in root.findall("link"):
@@ -81,28 +102,30 @@ def read_urdf(data: bytes, *, source: Path | None = None,
             raise BadInput(f"two links are named {link_name!r}", code="bad_urdf")
         link = Link(link_name)
         for index, collision in enumerate(element.findall("collision")):
-            shape = _read_shape(collision, f"collision {index} of link {link_name!r}", source,
-                                package_paths or {}, unreadable)
+            shape = _read_shape(collision, f"collision {index} of link {link_name!r}", meshes,
+                                unreadable)
             if shape is not None:
                 link.shapes.append(shape)
         links[link_name] = link
 
     # Typed as laser scanners: links named as one (not a mount, not an IR "range" sensor)
-    # and links carrying a Gazebo ray sensor.
+    # and links carrying a Gazebo scanner; Gazebo's sonars and depth cameras told apart.
     for link in links.values():
         if _LASER_NAME.search(link.name) and "mount" not in link.name.lower():
             link.is_laser = True
     for gazebo in root.findall("gazebo"):
         reference = gazebo.get("reference")
-        if reference in links and any(sensor.get("type") in _LASER_SENSOR_TYPES
-                                      for sensor in gazebo.iter("sensor")):
-            links[reference].is_laser = True
+        if reference in links:
+            for sensor in gazebo.iter("sensor"):
+                _read_gazebo_sensor(sensor, links[reference])
 
     if unreadable:
-        listed = ", ".join(unreadable[:5]) + (", ..." if len(unreadable) > 5 else "")
+        listed = "; ".join(unreadable[:5]) + ("; ..." if len(unreadable) > 5 else "")
         warnings.append(f"{len(unreadable)} collision mesh(es) could not be found or read ({listed}); "
                         "their extent is unknown and left out of the bounding box"
-                        + ("" if source is not None else " (an upload's meshes are never looked for)"))
+                        + ("" if meshes is not None else
+                           " (no mesh was looked for: upload the description as a package ZIP with its "
+                           "meshes, or give --package-path)"))
     joints: dict[str, Joint] = {}
     # Only <robot>'s own <joint> children: <transmission> elements nest <joint name=...>
     # references (and old PR2 files nest whole "screw" joints there).
@@ -185,6 +208,9 @@ def srdl_triples(model: RobotModel, namespace: str) -> list:
         add((subject, RDF.type, SRDL2_COMP.UrdfLink))
         if link.is_laser:
             add((subject, RDF.type, SRDL2_COMP.LaserScanner))
+        if link.sensor is not None:
+            add((subject, RDF.type, _SENSOR_CLASSES[link.sensor]))
+            add((subject, RE.sensorEvidence, Literal(link.sensor_note)))
         add((subject, SRDL2_COMP.urdfName, Literal(link.name)))
         for joint_name in model.child_joints[link.name]:
             add((subject, SRDL2_COMP.succeedingJoint, URIRef(model.joints[joint_name].iri)))
@@ -203,6 +229,8 @@ def srdl_triples(model: RobotModel, namespace: str) -> list:
             else:
                 add((node, SRDL2_COMP.mesh_filename, Literal(shape.mesh)))
                 add((node, RE.meshScale, Literal(" ".join(_format(v) for v in shape.size))))
+                if shape.points is not None and len(shape.points) <= MAX_STORED_VERTICES:
+                    add((node, RE.meshVertices, Literal(" ".join(_format(v) for v in shape.points.reshape(-1)))))
             if shape.box_min is not None:
                 for axis, low, high in zip("XYZ", shape.box_min, shape.box_max):
                     add((node, RE["min" + axis], double(low)))
@@ -241,9 +269,9 @@ def srdl_triples(model: RobotModel, namespace: str) -> list:
 
 def urdf_to_srdl(data: bytes, *, source: Path | None = None,
                  package_paths: Mapping[str, Path] | None = None,
-                 base_iri: str | None = None) -> tuple[bytes, RobotModel]:
+                 base_iri: str | None = None, meshes: MeshResolver | None = None) -> tuple[bytes, RobotModel]:
     """Convert a URDF to SRDL RDF/XML (loadable by rdflib and pyoxigraph); also return the model."""
-    model = read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri)
+    model = read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri, meshes=meshes)
     graph = Graph()
     for prefix, namespace in (("knowrob", KNOWROB), ("srdl2-comp", SRDL2_COMP), ("re", RE),
                               ("owl", OWL), ("xsd", XSD)):
@@ -295,7 +323,7 @@ def _read_joint(element) -> Joint:
     return joint
 
 
-def _read_shape(collision, where: str, source: Path | None, package_paths: Mapping[str, Path],
+def _read_shape(collision, where: str, meshes: MeshResolver | None,
                 unreadable: list[str]) -> Shape | None:
     geometry = collision.find("geometry")
     if geometry is None or len(geometry) == 0:
@@ -314,13 +342,18 @@ def _read_shape(collision, where: str, source: Path | None, package_paths: Mappi
         filename = _required(element, "filename", f"{where} <mesh>")
         scale = tuple(_numbers(element.get("scale", "1 1 1"), 3, f"{where} <mesh scale>"))
         shape = Shape("mesh", origin, scale, filename)
-        path = find_mesh(filename, source, package_paths)
-        extent = read_mesh_extent(path) if path is not None else None
-        if extent is None:
-            unreadable.append(filename)
+        path = meshes(filename) if meshes is not None else None
+        if meshes is not None and path is None:
+            unreadable.append(f"{filename} (not found)")
+        elif path is not None:
+            try:
+                shape.points = distinct_vertices(read_mesh_vertices(path) * np.asarray(scale))
+            except MeshUnreadable as error:
+                unreadable.append(f"{filename} ({error})")
+            else:
+                shape.box_min, shape.box_max = shape.points.min(axis=0), shape.points.max(axis=0)
         else:
-            low, high = extent[0] * scale, extent[1] * scale
-            shape.box_min, shape.box_max = np.minimum(low, high), np.maximum(low, high)
+            unreadable.append(filename)
         return shape
     else:
         raise BadInput(f"{where} has unknown geometry <{kind}>", code="bad_urdf")
@@ -411,36 +444,67 @@ def find_mesh(filename: str, source: Path | None, package_paths: Mapping[str, Pa
 
 
 def read_mesh_extent(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """The axis-aligned box of a mesh's vertices in its own frame: STL (binary or ASCII) or OBJ.
-
-    ``None`` for other formats or an unreadable file.
-    """
+    """The axis-aligned box of a mesh's vertices in its own frame, metres
+    (:func:`kb.robot.meshes.read_mesh_vertices`); ``None`` for an unreadable file."""
     try:
-        data = path.read_bytes()
-    except OSError:
-        return None
-    suffix = path.suffix.lower()
-    vertices = None
-    if suffix == ".stl":
-        vertices = _stl_vertices(data)
-    elif suffix == ".obj":
-        rows = re.findall(rb"^v\s+(\S+)\s+(\S+)\s+(\S+)", data, flags=re.MULTILINE)
-        vertices = np.array(rows, dtype=float) if rows else None
-    if vertices is None or len(vertices) == 0 or not np.isfinite(vertices).all():
+        vertices = read_mesh_vertices(Path(path))
+    except MeshUnreadable:
         return None
     return vertices.min(axis=0), vertices.max(axis=0)
 
 
-def _stl_vertices(data: bytes) -> np.ndarray | None:
-    if len(data) >= 84:
-        count = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-        if len(data) == 84 + 50 * count:
-            # Binary STL: per triangle a normal, three vertices (float32) and 2 attribute bytes.
-            record = np.dtype([("normal", "<f4", 3), ("vertices", "<f4", (3, 3)), ("attribute", "<u2")])
-            triangles = np.frombuffer(data, dtype=record, count=count, offset=84)
-            return triangles["vertices"].reshape(-1, 3).astype(float)
-    rows = re.findall(rb"vertex\s+(\S+)\s+(\S+)\s+(\S+)", data)
+# -- Gazebo sensors ------------------------------------------------------------------------
+
+_SENSOR_CLASSES = {"scanner": SRDL2_COMP.LaserScanner, "range": RE.RangeSensor,
+                   "depth_camera": RE.DepthCamera}
+
+
+def _read_gazebo_sensor(sensor, link: Link) -> None:
+    """Tell what a ``<gazebo reference=LINK><sensor>`` is: a planar scanner, a range sensor
+    (a sonar, or a ray sensor casting one or a few rays over a narrow angle, or one whose
+    plugin publishes a ``sensor_msgs/Range``) or a depth camera; record it on the link."""
+    kind = (sensor.get("type") or "").strip()
+    name = sensor.get("name") or kind
+    plugins = " ".join((plugin.get("filename") or "") for plugin in sensor.iter("plugin")).lower()
+    if kind in _RANGE_SENSOR_TYPES or sensor.find("sonar") is not None:
+        _set_sensor(link, "range", f"Gazebo {kind} sensor {name!r}")
+    elif kind in _RAY_SENSOR_TYPES:
+        samples, span = _horizontal_scan(sensor)
+        swept = f"{samples} horizontal sample(s) over {math.degrees(span):.0f} degrees"
+        if "range" in plugins or "sonar" in plugins:
+            _set_sensor(link, "range", f"Gazebo {kind} sensor {name!r} with a range plugin ({swept})")
+        elif samples < MIN_SCANNER_SAMPLES or span < NARROW_ANGLE:
+            _set_sensor(link, "range", f"Gazebo {kind} sensor {name!r} with {swept}: a range sensor "
+                                       f"(a scanner sweeps {MIN_SCANNER_SAMPLES} or more samples over "
+                                       f"{math.degrees(NARROW_ANGLE):.0f} degrees or more)")
+        else:
+            _set_sensor(link, "scanner", f"Gazebo {kind} sensor {name!r} with {swept}")
+            link.is_laser = True
+    elif kind in _DEPTH_SENSOR_TYPES or (kind == "camera" and ("depth" in plugins or "openni" in plugins)):
+        _set_sensor(link, "depth_camera", f"Gazebo {kind} sensor {name!r}")
+
+
+def _set_sensor(link: Link, kind: str, note: str) -> None:
+    # A link with a scanner and a sonar (rare) is a scanner: the stronger evidence wins.
+    if link.sensor != "scanner":
+        link.sensor, link.sensor_note = kind, note
+    if kind == "range" and link.sensor == "range":
+        link.is_laser = False  # a sonar named "..._scan" is still a sonar
+
+
+def _horizontal_scan(sensor) -> tuple[int, float]:
+    """The horizontal samples and angle (radians) a ray sensor sweeps (Gazebo's defaults: 1, 0)."""
+    scan = sensor.find("ray/scan/horizontal")
+    if scan is None:
+        scan = sensor.find("lidar/scan/horizontal")
+    if scan is None:
+        return 1, 0.0
     try:
-        return np.array(rows, dtype=float) if rows else None
+        samples = int(float((scan.findtext("samples") or "1").strip()))
+        low = float((scan.findtext("min_angle") or "0").strip())
+        high = float((scan.findtext("max_angle") or "0").strip())
     except ValueError:
-        return None
+        return 1, 0.0
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return samples, 0.0
+    return samples, abs(high - low)

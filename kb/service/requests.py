@@ -18,7 +18,7 @@ import hashlib
 import math
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 from rdflib import Literal, URIRef
@@ -34,7 +34,8 @@ from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, 
                              store_grid_files)
 from kb.mapping.octomap import OctoMap, read_octomap
 from kb.robot.description import RobotInfo, robot_info
-from kb.service.robots import load_robot_model, register_robot, robot_exists, stored_robot_info
+from kb.service.robots import (load_robot_model, register_robot, robot_exists, robot_notes,
+                               stored_robot_info)
 from kb.vocab import RE
 
 #: Kinds of map that come back with every answer for the environment, as they are.
@@ -138,7 +139,7 @@ class MapService:
             if cached is not None:
                 return cached
         environment = self.resolve_environment(request)
-        robot = self.resolve_robot(request)
+        robot = self.resolve_robot(request, environment)
         key = request.cache_key(environment, robot)
         cached = self._cached(key)
         if cached is not None:
@@ -165,9 +166,11 @@ class MapService:
             map_id = self.kb.uid_of(str(row["map"]), "maps")
             if str(row["kind"]) in ATTACHED_KINDS and map_id is not None:
                 answers.append(read_map(self.kb, map_id).to_json(self.kb, generated=False))
+        warnings = robot_notes(self.kb, robot)[0]
+        warnings += [warning for warning in info.warnings if warning not in warnings]
         answer = {"environment": environment, "robot": robot,
                   "laser": {"link": info.laser.link, "iri": info.laser.iri, "height": info.laser.height},
-                  "maps": answers}
+                  "maps": answers, "warnings": warnings}
         reused = copy.deepcopy(answer)
         for entry in reused["maps"]:
             entry["generated"] = False
@@ -211,8 +214,26 @@ class MapService:
                            details={"matched": listing})
         return next(iter(matched))
 
-    def resolve_robot(self, request: MapRequest) -> str:
-        """The uid of the stored robot, registering an attached SRDL first."""
+    def same_layer(self, environment: str) -> Callable[[float, float], bool]:
+        """Whether two heights above a robot's floor contact fall in one voxel layer of the
+        environment's current OctoMap (its floor height counted).
+
+        Raises
+        ------
+        NotFound, Conflict
+            No such environment, or it has no OctoMap.
+        """
+        facts = environment_facts(self.kb, environment)
+        if facts["octomap"] is None:
+            raise Conflict(f"environment {environment!r} has no OctoMap whose layers could decide "
+                           "between the robot's lasers", code="no_octomap")
+        resolution = float(read_map(self.kb, self.kb.uid_of(facts["octomap"], "maps")).parameters["resolution"])
+        floor = facts["floor_height"]
+        return lambda a, b: layer_index(floor + a, resolution) == layer_index(floor + b, resolution)
+
+    def resolve_robot(self, request: MapRequest, environment: str | None = None) -> str:
+        """The uid of the stored robot, registering an attached SRDL first (with lasers in one
+        voxel layer of ``environment`` standing for each other)."""
         if request.srdl is None:
             return request.robot
         data = request.srdl.encode("utf-8")
@@ -223,7 +244,8 @@ class MapService:
                                code="robot_exists")
             return uid  # named by its content's hash: the same description, stored before
         try:
-            register_robot(self.kb, uid, data, None, laser=request.laser)
+            register_robot(self.kb, uid, data, None, laser=request.laser,
+                           same_layer=self.same_layer(environment) if environment is not None else None)
         except Conflict:
             if request.robot is not None:
                 raise
@@ -232,10 +254,14 @@ class MapService:
 
     def robot_shape(self, robot: str, request: MapRequest) -> RobotInfo:
         """The robot's laser and bounding box at the requested joint positions."""
+        stored = stored_robot_info(self.kb, robot)  # the facts derived at registration
         if request.laser is None and not request.joint_positions:
-            return stored_robot_info(self.kb, robot)  # the facts derived at registration
+            return stored
         model = load_robot_model(self.kb, robot)
-        return robot_info(model, laser=request.laser, joint_positions=dict(request.joint_positions))
+        # The base laser chosen at registration (among candidates one environment decided
+        # between, maybe) stays the base laser when only the joints move.
+        return robot_info(model, laser=request.laser or stored.laser.iri,
+                          joint_positions=dict(request.joint_positions))
 
     def plan(self, facts: dict, octomap_record: MapRecord, info: RobotInfo) -> list[_Planned]:
         """The maps this robot needs, as voxel layers of the environment's OctoMap."""

@@ -17,6 +17,7 @@ bad input stores nothing and a robot is never seen without its inferences.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable, Mapping
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
@@ -27,13 +28,16 @@ from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, now_literal
 from kb.robot.description import LaserInfo, RobotInfo, read_robot_description, robot_info
+from kb.robot.kinematics import LaserCandidate
 from kb.robot.model import RobotModel
+from kb.robot.packages import PackageLimits
 from kb.robot.reasoning import closure
 from kb.robot.srdl import model_from_srdl
 from kb.vocab import RE
 
 __all__ = ["register_robot", "load_robot_model", "derive_robot_facts", "kinematic_chain",
-           "inferred_graph", "stored_robot_info", "robot_exists", "list_robots", "robot_record"]
+           "inferred_graph", "stored_robot_info", "robot_notes", "robot_exists", "list_robots",
+           "robot_record"]
 
 
 def inferred_graph(record: str) -> str:
@@ -44,11 +48,18 @@ def inferred_graph(record: str) -> str:
 # -- the knowledge base ---------------------------------------------------------------------
 
 def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filename: str | None = None,
-                   *, laser: str | None = None, replace: bool = False) -> RobotInfo:
+                   *, laser: str | None = None, replace: bool = False, top_file: str | None = None,
+                   xacro_arguments: Mapping[str, str] | None = None,
+                   same_layer: Callable[[float, float], bool] | None = None) -> RobotInfo:
     """Read, reason over and store a robot description under ``uid``.
 
-    ``laser`` names the base laser where the description has several candidates;
-    ``replace`` allows replacing a robot stored under ``uid`` before.
+    ``data`` is a URDF, a xacro, an SRDL or a ZIP of description packages whose top file is
+    ``top_file`` (capped by the ``package_max_*`` settings); ``xacro_arguments`` are a xacro's
+    ``name:=value`` arguments. ``laser`` names the base laser where the description has
+    several candidates; ``same_layer`` (from the environment a request names) lets
+    candidates in one voxel layer stand for each other; ``replace`` allows replacing a
+    robot stored under ``uid`` before. The reading's warnings and every laser candidate
+    considered are stored with the inferences.
 
     Raises
     ------
@@ -61,12 +72,14 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     """
     check_uid(uid)
     record = knowledge_base.iri("robots", uid)
-    model = read_robot_description(data, filename, max_bytes=knowledge_base.settings.max_upload_bytes)
+    model = read_robot_description(data, filename, max_bytes=knowledge_base.settings.max_upload_bytes,
+                                   top_file=top_file, xacro_arguments=xacro_arguments,
+                                   limits=PackageLimits.from_settings(knowledge_base.settings))
     model.srdl, dropped = knowledge_base.without_claims_on_own_iris(model.srdl)
     if dropped:
         model.warnings.append(f"{dropped} triple(s) about the service's own IRIs "
                               f"({knowledge_base.settings.base_iri}...) were left out of the description")
-    info = robot_info(model, laser=laser)
+    info = robot_info(model, laser=laser, same_layer=same_layer)
     description = model.srdl + _record_triples(record, uid, model)
     inferred = closure(model.srdl) + _derived_triples(record, model, info)
     with knowledge_base.writing:
@@ -108,9 +121,25 @@ def stored_robot_info(knowledge_base: KnowledgeBase, uid: str) -> RobotInfo:
         raise NotFound(f"no robot is registered under {uid!r}")
     row = rows.rows[0]
     name = str(row.get("laserName", "")) or re.split(r"[#/]", str(row["laser"]))[-1]
+    warnings, candidates = robot_notes(knowledge_base, uid)
     return RobotInfo(str(row["individual"]), LaserInfo(name, str(row["laser"]), float(row["laserHeight"])),
                      tuple(float(row[k]) for k in ("minX", "minY", "minZ")),
-                     tuple(float(row[k]) for k in ("maxX", "maxY", "maxZ")), [])
+                     tuple(float(row[k]) for k in ("maxX", "maxY", "maxZ")), warnings, candidates)
+
+
+def robot_notes(knowledge_base: KnowledgeBase, uid: str) -> tuple[list[str], tuple[LaserCandidate, ...]]:
+    """What reading a registered robot's description noted: its warnings and every laser
+    candidate considered (named query ``robot-notes``)."""
+    warnings: list[str] = []
+    candidates: list[LaserCandidate] = []
+    for row in knowledge_base.run("robot-notes", robot=URIRef(knowledge_base.iri("robots", uid))):
+        if "warning" in row:
+            warnings.append(str(row["warning"]))
+        else:
+            candidates.append(LaserCandidate(str(row["candidateName"]),
+                                             float(row["height"]) if "height" in row else None,
+                                             bool(row["taken"].toPython()), str(row["reason"])))
+    return warnings, tuple(candidates)
 
 
 def derive_robot_facts(knowledge_base: KnowledgeBase, uid: str, *, laser: str | None = None) -> RobotInfo:
@@ -172,6 +201,16 @@ def _derived_triples(record: str, model: RobotModel, info: RobotInfo) -> list:
     for axis, low, high in zip("XYZ", info.bounding_box_min, info.bounding_box_max):
         triples.append((box, RE["min" + axis], double(low)))
         triples.append((box, RE["max" + axis], double(high)))
+    for warning in info.warnings:
+        triples.append((subject, RE.warning, Literal(warning)))
+    for index, candidate in enumerate(info.laser_candidates):
+        node = URIRef(f"{record}#laser-candidate-{index}")
+        triples += [(subject, RE.laserCandidate, node), (node, RDF.type, RE.LaserCandidate),
+                    (node, RE.candidateLink, URIRef(model.links[candidate.link].iri)),
+                    (node, RE.candidateName, Literal(candidate.link)),
+                    (node, RE.taken, Literal(candidate.taken)), (node, RE.reason, Literal(candidate.reason))]
+        if candidate.height is not None:
+            triples.append((node, RE.candidateHeight, double(candidate.height)))
     return triples
 
 
@@ -217,5 +256,6 @@ def robot_record(knowledge_base: KnowledgeBase, uid: str) -> dict:
     served = (knowledge_base.uid_of(str(row["map"]), "maps")
               for row in knowledge_base.run("robot-maps", robot=URIRef(knowledge_base.iri("robots", uid))))
     maps = [read_map(knowledge_base, map_id).to_json(knowledge_base) for map_id in served if map_id is not None]
+    warnings = info.warnings + [warning for warning in model.warnings if warning not in info.warnings]
     return {"uid": uid, "iri": knowledge_base.iri("robots", uid), "label": str(listed.rows[0].get("label", uid)),
-            **info.to_json(), "chain": chain, "warnings": list(model.warnings), "maps": maps}
+            **info.to_json(), **info.notes_json(), "chain": chain, "warnings": warnings, "maps": maps}
