@@ -16,6 +16,7 @@ from kb.service.environments import (add_octomap_revision, attach_semantic_map,
                              upload_occupancy_map)
 from kb.errors import BadInput, UnsupportedMediaType
 from kb.service.maps import map_file, read_map
+from kb.robot.xacro_expansion import parse_xacro_arguments
 from kb.service.robots import list_robots, register_robot, robot_record
 from kb.service.requests import MapRequest, map_service
 from server.app import current_kb
@@ -116,12 +117,22 @@ def robots():
     return jsonify(list_robots(current_kb()))
 
 
+def description_fields() -> dict:
+    """The form fields of a description upload beside the file: a package ZIP's top ``file``
+    and the xacro ``arg`` fields (``name:=value``, repeatable)."""
+    return {"top_file": request.form.get("file") or None,
+            "xacro_arguments": parse_xacro_arguments(request.form.getlist("arg"))}
+
+
 @api.post("/robots")
 @requires_token
 def create_robot():
     description, name = _upload("description")
     uid = request.form.get("uid", "")
-    register_robot(current_kb(), uid, description, name, laser=request.form.get("laser") or None)
+    environment = request.form.get("environment") or None
+    same_layer = map_service(current_kb()).same_layer(environment) if environment else None
+    register_robot(current_kb(), uid, description, name, laser=request.form.get("laser") or None,
+                   same_layer=same_layer, **description_fields())
     response = jsonify(robot_record(current_kb(), uid))
     response.status_code = 201
     response.headers["Location"] = url_for("api.robot", uid=uid)

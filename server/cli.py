@@ -91,6 +91,44 @@ def token_list(data_dir: str | None) -> None:
         click.echo(f"{name}\t{entry['created']}\t{'revoked' if entry['revoked'] else 'active'}")
 
 
+def _read_robot(description: str, package_paths: tuple[str, ...], top_file: str | None,
+                xacro_arguments: tuple[str, ...], base_iri: str | None = None):
+    """The robot model of a description given on the command line: a URDF, xacro or SRDL
+    file, a package folder or a package ZIP (``top_file`` inside it)."""
+    from pathlib import Path
+
+    from kb.robot.description import read_description_tree, read_robot_description
+    from kb.robot.packages import PackageTree
+    from kb.robot.xacro_expansion import parse_xacro_arguments
+
+    path = Path(description)
+    packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
+    arguments = parse_xacro_arguments(xacro_arguments)
+    if path.is_dir():
+        tree = PackageTree.from_folder(path)
+        tree.packages.update(packages)
+        return read_description_tree(tree, top_file, xacro_arguments=arguments, base_iri=base_iri)
+    return read_robot_description(path.read_bytes(), path.name, source=path, package_paths=packages,
+                                  top_file=top_file, xacro_arguments=arguments, base_iri=base_iri)
+
+
+_DESCRIPTION_OPTIONS = (
+    click.option("--package-path", "package_paths", multiple=True, metavar="NAME=DIR",
+                 help="Folder of ROS package NAME, for package://NAME/... meshes and $(find NAME) "
+                      "(repeatable; a xacro's own package is found by its package.xml)."),
+    click.option("--file", "top_file", metavar="PATH",
+                 help="With a package folder or ZIP: its top file, e.g. urdf/robot.urdf.xacro."),
+    click.option("--arg", "xacro_arguments", multiple=True, metavar="NAME:=VALUE",
+                 help="A xacro argument (repeatable)."),
+)
+
+
+def _description_options(command):
+    for option in reversed(_DESCRIPTION_OPTIONS):
+        command = option(command)
+    return command
+
+
 def _package_path(value: str) -> tuple[str, str]:
     name, sep, folder = value.partition("=")
     if not sep or not name or not folder:
@@ -99,22 +137,21 @@ def _package_path(value: str) -> tuple[str, str]:
 
 
 @main.command("urdf2srdl")
-@click.argument("urdf", type=click.Path(exists=True, dir_okay=False))
+@click.argument("urdf", type=click.Path(exists=True))
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="Write the SRDL here (default: standard output).")
 @click.option("--base-iri", help="Namespace of the robot's individuals "
                                  "(default http://knowrob.org/kb/ROBOT.owl#).")
-@click.option("--package-path", "package_paths", multiple=True, metavar="NAME=DIR",
-              help="Folder of ROS package NAME, for package://NAME/... meshes (repeatable).")
-def urdf2srdl(urdf: str, output: str | None, base_iri: str | None, package_paths: tuple[str, ...]) -> None:
-    """Convert a URDF to SRDL (RDF/XML in KnowRob's vocabulary)."""
+@_description_options
+def urdf2srdl(urdf: str, output: str | None, base_iri: str | None, package_paths: tuple[str, ...],
+              top_file: str | None, xacro_arguments: tuple[str, ...]) -> None:
+    """Convert a URDF (or a xacro, a package folder or ZIP) to SRDL (RDF/XML in KnowRob's vocabulary)."""
     from pathlib import Path
 
-    from kb.robot.urdf import urdf_to_srdl
+    from kb.robot.urdf import srdl_document
 
-    packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
-    path = Path(urdf)
-    srdl, model = urdf_to_srdl(path.read_bytes(), source=path, package_paths=packages, base_iri=base_iri)
+    model = _read_robot(urdf, package_paths, top_file, xacro_arguments, base_iri)
+    srdl = srdl_document(model)
     for warning in model.warnings:
         click.echo(f"warning: {warning}", err=True)
     if output:
@@ -134,29 +171,33 @@ def _joint_value(value: str) -> tuple[str, float]:
 
 
 @main.command("robot-info")
-@click.argument("description", type=click.Path(exists=True, dir_okay=False))
+@click.argument("description", type=click.Path(exists=True))
 @click.option("--laser", help="The base laser's link name or IRI (default: found from the description).")
 @click.option("--joint", "joints", multiple=True, metavar="NAME=VALUE",
               help="A joint position in radians or metres (repeatable; others are 0).")
-@click.option("--package-path", "package_paths", multiple=True, metavar="NAME=DIR",
-              help="Folder of ROS package NAME, for a URDF's package://NAME/... meshes.")
-@click.option("--json", "as_json", is_flag=True, help="Print DESIGN.md's JSON object.")
+@_description_options
+@click.option("--json", "as_json", is_flag=True,
+              help="Print DESIGN.md's JSON object (plus laser_candidates).")
 def robot_info_command(description: str, laser: str | None, joints: tuple[str, ...],
-                       package_paths: tuple[str, ...], as_json: bool) -> None:
-    """Base laser and bounding box of a robot described by a URDF or an SRDL file."""
+                       package_paths: tuple[str, ...], top_file: str | None,
+                       xacro_arguments: tuple[str, ...], as_json: bool) -> None:
+    """Base laser and bounding box of a robot: a URDF, xacro or SRDL file, or a description
+    package (a folder or a ZIP) with its meshes."""
     import json
-    from pathlib import Path
 
-    from kb.robot.description import read_robot_description, robot_info
+    from kb.robot.description import robot_info
 
-    path = Path(description)
-    packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
-    model = read_robot_description(path.read_bytes(), path.name, source=path, package_paths=packages)
-    info = robot_info(model, laser=laser, joint_positions=dict(map(_joint_value, joints)))
+    model = _read_robot(description, package_paths, top_file, xacro_arguments)
+    try:
+        info = robot_info(model, laser=laser, joint_positions=dict(map(_joint_value, joints)))
+    except RoboEarthError as error:
+        for candidate in (error.details or {}).get("considered", []) if isinstance(error.details, dict) else []:
+            click.echo(f"candidate: {_candidate_line(candidate)}", err=True)
+        raise
     for warning in info.warnings:
         click.echo(f"warning: {warning}", err=True)
     if as_json:
-        click.echo(json.dumps(info.to_json()))
+        click.echo(json.dumps({**info.to_json(), "laser_candidates": info.notes_json()["laser_candidates"]}))
         return
     low, high = info.bounding_box_min, info.bounding_box_max
     click.echo(f"robot         {info.robot}")
@@ -164,6 +205,13 @@ def robot_info_command(description: str, laser: str | None, joints: tuple[str, .
     click.echo(f"laser height  {info.laser.height:.3f} m")
     click.echo("bounding box  x [{:.3f}, {:.3f}]  y [{:.3f}, {:.3f}]  z [{:.3f}, {:.3f}] m".format(
         low[0], high[0], low[1], high[1], low[2], high[2]))
+    for candidate in info.laser_candidates:
+        click.echo(f"candidate     {_candidate_line(candidate.to_json())}")
+
+
+def _candidate_line(candidate: dict) -> str:
+    height = "" if candidate["height"] is None else f" at {candidate['height']:.3f} m"
+    return f"{candidate['link']}{height}: {'taken' if candidate['taken'] else 'left'}, {candidate['reason']}"
 
 
 @main.command()
@@ -230,7 +278,12 @@ def extract(octomap: str, height: float | None, min_z: float | None, max_z: floa
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--format", "output_format", type=click.Choice(["text", "json"]), default="text",
               show_default=True, help="text: one finding a line, for people; json: one array of reports.")
-def validate_command(files: tuple[str, ...], output_format: str) -> None:
+@click.option("--file", "top_file", metavar="PATH",
+              help="With a package ZIP: its top file, e.g. urdf/robot.urdf.xacro.")
+@click.option("--arg", "xacro_arguments", multiple=True, metavar="NAME:=VALUE",
+              help="A xacro argument (repeatable).")
+def validate_command(files: tuple[str, ...], output_format: str, top_file: str | None,
+                     xacro_arguments: tuple[str, ...]) -> None:
     """Check robot descriptions (URDF or SRDL) for ontology authors.
 
     Exit status: 0 valid (warnings allowed), 1 errors found, 2 a file cannot be read as
@@ -240,12 +293,15 @@ def validate_command(files: tuple[str, ...], output_format: str) -> None:
     from pathlib import Path
 
     from kb.robot.validate import validate_description
+    from kb.robot.xacro_expansion import parse_xacro_arguments
 
+    arguments = parse_xacro_arguments(xacro_arguments)
     results: list[dict] = []
     unreadable = errors = 0
     for name in files:
         try:
-            report = validate_description(Path(name).read_bytes(), name)
+            report = validate_description(Path(name).read_bytes(), name, top_file=top_file,
+                                          xacro_arguments=arguments)
         except (RoboEarthError, OSError) as error:
             unreadable += 1
             message = error.message if isinstance(error, RoboEarthError) else str(error)
@@ -260,7 +316,80 @@ def validate_command(files: tuple[str, ...], output_format: str) -> None:
             for finding in report.findings:
                 subject = " ".join(part for part in (finding.individual, finding.property) if part)
                 click.echo(f"{name}: {finding.severity} [{finding.check}] {subject}\n    {finding.message}")
+            for candidate in report.laser_candidates:
+                click.echo(f"{name}: laser candidate {_candidate_line(candidate)}")
             click.echo(f"{name}: {report.errors} error(s), {report.warnings} warning(s)")
     if output_format == "json":
         click.echo(json.dumps(results, indent=2))
     raise SystemExit(2 if unreadable else 1 if errors else 0)
+
+
+@main.command()
+@click.option("--server", "server_url", required=True, metavar="URL", help="The map service, e.g. http://localhost:5000.")
+@click.option("--environment", required=True, metavar="UID", help="The environment whose maps to fetch.")
+@click.option("--robot", required=True, metavar="FILE|UID",
+              help="A registered robot's uid, or its description: a URDF or SRDL file (attached to the "
+                   "request), a xacro, a package folder or ZIP (registered first).")
+@click.option("--joint", "joints", multiple=True, metavar="NAME=VALUE",
+              help="A joint position in radians or metres (repeatable; others are 0).")
+@click.option("--laser", help="The base laser's link name or IRI, for a robot with several.")
+@click.option("--file", "top_file", metavar="PATH", help="With a package folder or ZIP: its top file.")
+@click.option("--arg", "xacro_arguments", multiple=True, metavar="NAME:=VALUE", help="A xacro argument (repeatable).")
+@click.option("--uid", help="The uid to register a description under (default: from its sha256).")
+@click.option("--token", envvar="ROBOEARTH_TOKEN", help="Write token [default: $ROBOEARTH_TOKEN].")
+@click.option("-o", "--output", "directory", required=True, type=click.Path(file_okay=False),
+              help="Folder to write the maps' YAML and images into.")
+def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...], laser: str | None,
+          top_file: str | None, xacro_arguments: tuple[str, ...], uid: str | None, token: str | None,
+          directory: str) -> None:
+    """Get a robot's maps of an environment as map_server files, every download checked.
+
+    Registers or attaches the description if a file is given, asks for the maps, downloads
+    each map's ZIP, checks it against the sha256 of its ETag and metadata, unpacks the
+    YAML and image into the folder and prints the commands that load them in ROS.
+    """
+    import hashlib
+    from pathlib import Path
+
+    from kb.robot.xacro_expansion import parse_xacro_arguments
+    from roboearth.client import Client, HashMismatch, ServiceError, package_zip
+
+    client = Client(server_url, token=token)
+    positions = dict(map(_joint_value, joints))
+    path = Path(robot)
+    try:
+        srdl = robot_uid = None
+        if path.exists():
+            data = package_zip(path) if path.is_dir() else path.read_bytes()
+            if path.is_dir() or data[:4] == b"PK\x03\x04" or path.name.endswith(".xacro"):
+                robot_uid = uid or "robot-" + hashlib.sha256(data).hexdigest()[:16]
+                try:
+                    client.register_robot(robot_uid, data, path.name + (".zip" if path.is_dir() else ""),
+                                          top_file=top_file, laser=laser, environment=environment,
+                                          xacro_arguments=parse_xacro_arguments(xacro_arguments))
+                    click.echo(f"registered robot {robot_uid}")
+                except ServiceError as error:
+                    if error.code != "robot_exists" or uid is not None:
+                        raise
+                    click.echo(f"robot {robot_uid} is registered already (same description)")
+            else:
+                srdl = data.decode("utf-8")
+        else:
+            robot_uid = robot
+        fetched = client.maps_for(environment, Path(directory), robot=robot_uid, srdl=srdl, laser=laser,
+                                  joint_positions=positions)
+    except ServiceError as error:
+        raise click.ClickException(f"the service refused: {error.message} ({error.status} {error.code})") from None
+    except HashMismatch as error:
+        raise click.ClickException(f"download refused: {error}") from None
+    except OSError as error:
+        raise click.ClickException(f"cannot reach {server_url}: {error}") from None
+    answer = fetched.answer
+    click.echo(f"robot {answer['robot']}: base laser {answer['laser']['link']} at {answer['laser']['height']:.3f} m")
+    for warning in answer.get("warnings", []):
+        click.echo(f"warning: {warning}", err=True)
+    for entry in fetched.maps:
+        click.echo(f"{entry.kind} map: {entry.yaml} and {entry.image} (sha256 checked)")
+    for entry in fetched.maps:
+        click.echo(f"  ROS 2: ros2 run nav2_map_server map_server --ros-args -p yaml_filename:={entry.yaml}")
+        click.echo(f"  ROS 1: rosrun map_server map_server {entry.yaml}")

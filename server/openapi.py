@@ -107,10 +107,17 @@ def openapi_document() -> dict:
             "/api/robots": {
                 "get": {"summary": "List robots",
                         "responses": {"200": {"description": "Robots", "content": _JSON_ARRAY}}},
-                "post": {"summary": "Register a robot from its URDF or SRDL (RDF/XML or Turtle)",
+                "post": {"summary": "Register a robot from its URDF, xacro, SRDL (RDF/XML or Turtle) "
+                                    "or a ZIP of its description package(s) with their meshes",
+                         "description": "A ZIP names its top file in `file`; `arg` (repeatable) gives "
+                                        "xacro arguments as name:=value; `environment` lets laser "
+                                        "candidates in one voxel layer of that environment stand for each other.",
                          "security": _BEARER,
                          "requestBody": _multipart({"uid": _UID, "description": _FILE,
-                                                    "laser": {"type": "string"}}, ["uid", "description"]),
+                                                    "laser": {"type": "string"}, "file": {"type": "string"},
+                                                    "arg": {"type": "array", "items": {"type": "string"}},
+                                                    "environment": {"type": "string"}},
+                                                   ["uid", "description"]),
                          "responses": {"201": {"description": "Created", "content": _JSON_OBJECT},
                                        **_WRITE_ERRORS}},
             },

@@ -190,8 +190,14 @@ def validate():
             error = "choose a file to validate"
         else:
             try:
+                from kb.robot.packages import PackageLimits
+                from server.api import description_fields
+
+                settings = current_kb().settings
                 report = validate_description(upload.read(), upload.filename,
-                                              max_bytes=current_kb().settings.max_upload_bytes).to_json()
+                                              max_bytes=settings.max_upload_bytes,
+                                              limits=PackageLimits.from_settings(settings),
+                                              **description_fields()).to_json()
             except RoboEarthError as failure:
                 error = failure.message
     return render_template("validate.html", report=report, error=error)

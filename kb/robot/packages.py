@@ -62,14 +62,17 @@ class PackageTree:
     @classmethod
     def from_folder(cls, root: Path, *, confined: bool = False) -> PackageTree:
         """The packages under ``root``: each folder holding a ``package.xml``, by its ``<name>``
-        (else the folder's name); ``root`` itself counts by its folder name if none does."""
+        (else the folder's name); then each top folder by its name (a ZIP of a package
+        without its manifest), and ``root`` itself by its name."""
         root = Path(root).resolve()
         packages: dict[str, Path] = {}
         for manifest in sorted(root.rglob("package.xml")):
             if manifest.is_file() and not manifest.is_symlink():
                 packages.setdefault(_package_name(manifest), manifest.parent)
-        if not packages:
-            packages[root.name] = root
+        for folder in sorted(root.iterdir()):
+            if folder.is_dir() and not folder.is_symlink():
+                packages.setdefault(folder.name, folder)
+        packages.setdefault(root.name, root)
         return cls(root, packages, confined)
 
     def file(self, relative: str) -> Path:

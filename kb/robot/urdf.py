@@ -272,12 +272,17 @@ def urdf_to_srdl(data: bytes, *, source: Path | None = None,
                  base_iri: str | None = None, meshes: MeshResolver | None = None) -> tuple[bytes, RobotModel]:
     """Convert a URDF to SRDL RDF/XML (loadable by rdflib and pyoxigraph); also return the model."""
     model = read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri, meshes=meshes)
+    return srdl_document(model), model
+
+
+def srdl_document(model: RobotModel) -> bytes:
+    """A robot model's SRDL as RDF/XML (loadable by rdflib and pyoxigraph)."""
     graph = Graph()
     for prefix, namespace in (("knowrob", KNOWROB), ("srdl2-comp", SRDL2_COMP), ("re", RE),
                               ("owl", OWL), ("xsd", XSD)):
         graph.bind(prefix, namespace)
     graph.addN((s, p, o, graph) for s, p, o in model.srdl)
-    return graph.serialize(format="xml", encoding="utf-8"), model
+    return graph.serialize(format="xml", encoding="utf-8")
 
 
 # -- reading elements -----------------------------------------------------------------------

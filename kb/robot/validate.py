@@ -49,7 +49,7 @@ external reference, the upload size limit); nothing but an unreadable file raise
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -62,10 +62,13 @@ from kb.robot import kinematics
 from kb.errors import BadInput
 from kb.robot.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
 from kb.robot.model import Joint, Link, RobotModel, tree_problems
-from kb.robot.description import checked_description, description_format, document_base_iri
+from kb.robot.description import (checked_description, description_format, document_base_iri,
+                                  read_robot_description)
+from kb.robot.packages import PackageLimits, is_zip
 from kb.robot.srdl import model_from_srdl, parse_srdl
 from kb.store import OxigraphStore, Triple, parse_rdf
 from kb.robot.urdf import parse_urdf_document, read_urdf
+from kb.robot.xacro_expansion import is_xacro
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
 __all__ = ["Finding", "Report", "validate_description", "SEVERITIES", "TOLERANCE", "FLOOR_MARGIN"]
@@ -118,6 +121,8 @@ class Report:
 
     file: str
     findings: list[Finding] = field(default_factory=list)
+    #: Every link the base laser choice considered: ``{"link", "height", "taken", "reason"}``.
+    laser_candidates: list[dict] = field(default_factory=list)
 
     @property
     def errors(self) -> int:
@@ -128,14 +133,18 @@ class Report:
         return sum(finding.severity == "warning" for finding in self.findings)
 
     def to_json(self) -> dict:
-        """``{"file", "errors", "warnings", "findings": [...]}``."""
+        """``{"file", "errors", "warnings", "findings": [...], "laser_candidates": [...]}``."""
         return {"file": self.file, "errors": self.errors, "warnings": self.warnings,
-                "findings": [finding.to_json() for finding in self.findings]}
+                "findings": [finding.to_json() for finding in self.findings],
+                "laser_candidates": list(self.laser_candidates)}
 
 
 def validate_description(data: bytes, filename: str | None = None, *,
-                         max_bytes: int | None = None) -> Report:
-    """Validate a robot description: URDF, or SRDL as RDF/XML or Turtle (found from the content).
+                         max_bytes: int | None = None, top_file: str | None = None,
+                         xacro_arguments: Mapping[str, str] | None = None,
+                         limits: PackageLimits | None = None) -> Report:
+    """Validate a robot description: URDF, xacro (by its name), a ZIP of description
+    packages (its top file ``top_file``), or SRDL as RDF/XML or Turtle (found from the content).
 
     Parameters
     ----------
@@ -150,32 +159,53 @@ def validate_description(data: bytes, filename: str | None = None, *,
     ------
     BadInput
         Only when ``data`` cannot be read as RDF or URDF at all: not XML or Turtle, not
-        well-formed, unsafe XML entities. Everything else is a finding.
+        well-formed, unsafe XML entities, a ZIP or xacro refused. Everything else is a finding.
     PayloadTooLarge
         ``data`` is larger than ``max_bytes``.
     """
     data = checked_description(data, max_bytes)
     name = filename or "description"
-    kind = description_format(data)
-    if kind == "urdf":
+    if is_zip(data) or is_xacro(filename):
+        # Expanded and unpacked as the service would; what refuses the package is unreadable.
+        try:
+            model = read_robot_description(data, filename, max_bytes=max_bytes, top_file=top_file,
+                                           xacro_arguments=xacro_arguments, limits=limits)
+        except BadInput as error:
+            if error.code != "bad_urdf" and error.code != "bad_robot":
+                raise
+            return Report(name, _urdf_findings(error))
+        findings, model = _check(model.srdl, model.warnings, model)
+    elif description_format(data) == "urdf":
         parse_urdf_document(data)
         try:
             model = read_urdf(data)
         except BadInput as error:
             return Report(name, _urdf_findings(error))
-        findings = _check(model.srdl, model.warnings, model)
+        findings, model = _check(model.srdl, model.warnings, model)
     else:
-        triples, warnings = parse_srdl(data, kind, base_iri=document_base_iri(filename, "robot"),
-                                       max_bytes=len(data))
-        findings = _check(triples, warnings, None)
+        triples, warnings = parse_srdl(data, description_format(data),
+                                       base_iri=document_base_iri(filename, "robot"), max_bytes=len(data))
+        findings, model = _check(triples, warnings, None)
     order = {severity: index for index, severity in enumerate(SEVERITIES)}
     findings.sort(key=lambda f: (order[f.severity], f.check, f.individual, f.property))
-    return Report(name, findings)
+    return Report(name, findings, _laser_candidates(model))
+
+
+def _laser_candidates(model: RobotModel | None) -> list[dict]:
+    """Every link the base laser choice considers, taken or left, with why."""
+    if model is None:
+        return []
+    try:
+        return [candidate.to_json() for candidate in kinematics.choose_base_laser(model, {}).candidates]
+    except BadInput as error:
+        details = error.details if isinstance(error.details, dict) else {}
+        return list(details.get("considered", []))
 
 
 # -- the checks ------------------------------------------------------------------------------
 
-def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel | None) -> list[Finding]:
+def _check(triples: list[Triple], reading_warnings: list[str],
+           model: RobotModel | None) -> tuple[list[Finding], RobotModel | None]:
     store = OxigraphStore(None)
     try:
         store.add_to_graph(_DESCRIPTION, triples)
@@ -203,7 +233,7 @@ def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel
         findings += _reasoning(store, triples, structure.robots)
     finally:
         store.close()
-    return findings
+    return findings, model
 
 
 @lru_cache(maxsize=1)

@@ -94,6 +94,25 @@ def is_xacro(filename: str | None) -> bool:
     return bool(filename and filename.lower().endswith(".xacro"))
 
 
+def parse_xacro_arguments(items: Iterable[str]) -> dict[str, str]:
+    """``name:=value`` (or ``name=value``) items as a dict.
+
+    Raises
+    ------
+    BadInput
+        An item without a name or a ``:=``.
+    """
+    arguments = {}
+    for item in items:
+        name, separator, value = str(item).partition(":=")
+        if not separator:
+            name, separator, value = str(item).partition("=")
+        if not separator or not name.strip():
+            raise BadInput(f"a xacro argument is name:=value, not {item!r}", code="bad_xacro_argument")
+        arguments[name.strip()] = value
+    return arguments
+
+
 def expand_xacro(top: Path, *, packages: Mapping[str, Path] | None = None,
                  arguments: Mapping[str, str] | None = None, confine: Iterable[Path] | None = None,
                  max_bytes: int = 64 * 1024 * 1024) -> bytes:
