@@ -50,8 +50,8 @@ from kb.errors import BadInput
 MAX_VALUE_LENGTH = 1_000_000
 #: Largest integer an expression may make, in bits.
 MAX_INTEGER_BITS = 4096
-#: Most macro calls in one expansion (the PR2's xacro makes about 400).
-MAX_MACRO_CALLS = 20_000
+#: Most macro calls in one expansion (the PR2's xacro makes a few hundred; xacro takes ~0.2 ms a call).
+MAX_MACRO_CALLS = 5_000
 #: Most elements macro calls may copy in one expansion.
 MAX_EXPANDED_ELEMENTS = 500_000
 #: Most files (includes and YAML) one expansion may read.
