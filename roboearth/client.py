@@ -30,7 +30,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Client", "ServiceError", "HashMismatch", "FetchedMap", "FetchedMaps", "package_zip"]
+__all__ = ["Client", "ServiceError", "HashMismatch", "FetchedMap", "FetchedMaps", "package_zip",
+           "top_in_folder_zip"]
 
 _CHUNK = 64 * 1024
 #: Map kinds ``maps_for`` downloads for map_server.
@@ -150,6 +151,7 @@ class Client:
         if isinstance(description, Path):
             if description.is_dir():
                 filename = filename or description.name + ".zip"
+                top_file = top_in_folder_zip(description, top_file)
                 description = package_zip(description)
             else:
                 filename = filename or description.name
@@ -260,6 +262,15 @@ class Client:
         saved = [self.save_map(entry, Path(directory)) for entry in answer.get("maps", [])
                  if entry.get("kind") in wanted and "zip" in entry.get("files", {})]
         return FetchedMaps(answer, saved)
+
+
+def top_in_folder_zip(folder: Path, top_file: str | None) -> str | None:
+    """The top file's path in :func:`package_zip` of ``folder`` (whose paths start with the
+    folder's name), given it relative to the folder or already so."""
+    name = Path(folder).name
+    if top_file is None or top_file.startswith(name + "/"):
+        return top_file
+    return f"{name}/{top_file.lstrip('/')}"
 
 
 def package_zip(folder: Path) -> bytes:

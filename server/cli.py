@@ -177,7 +177,7 @@ def _joint_value(value: str) -> tuple[str, float]:
               help="A joint position in radians or metres (repeatable; others are 0).")
 @_description_options
 @click.option("--json", "as_json", is_flag=True,
-              help="Print DESIGN.md's JSON object (plus laser_candidates).")
+              help="Print DESIGN.md's JSON object (the laser candidates go to standard error).")
 def robot_info_command(description: str, laser: str | None, joints: tuple[str, ...],
                        package_paths: tuple[str, ...], top_file: str | None,
                        xacro_arguments: tuple[str, ...], as_json: bool) -> None:
@@ -197,7 +197,9 @@ def robot_info_command(description: str, laser: str | None, joints: tuple[str, .
     for warning in info.warnings:
         click.echo(f"warning: {warning}", err=True)
     if as_json:
-        click.echo(json.dumps({**info.to_json(), "laser_candidates": info.notes_json()["laser_candidates"]}))
+        for candidate in info.laser_candidates:
+            click.echo(f"candidate: {_candidate_line(candidate.to_json())}", err=True)
+        click.echo(json.dumps(info.to_json()))
         return
     low, high = info.bounding_box_min, info.bounding_box_max
     click.echo(f"robot         {info.robot}")
@@ -352,7 +354,7 @@ def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...]
     from pathlib import Path
 
     from kb.robot.xacro_expansion import parse_xacro_arguments
-    from roboearth.client import Client, HashMismatch, ServiceError, package_zip
+    from roboearth.client import Client, HashMismatch, ServiceError, package_zip, top_in_folder_zip
 
     client = Client(server_url, token=token)
     positions = dict(map(_joint_value, joints))
@@ -361,6 +363,8 @@ def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...]
         srdl = robot_uid = None
         if path.exists():
             data = package_zip(path) if path.is_dir() else path.read_bytes()
+            if path.is_dir():
+                top_file = top_in_folder_zip(path, top_file)
             if path.is_dir() or data[:4] == b"PK\x03\x04" or path.name.endswith(".xacro"):
                 robot_uid = uid or "robot-" + hashlib.sha256(data).hexdigest()[:16]
                 try:

@@ -49,7 +49,7 @@ def test_fetch_writes_map_server_files_equal_to_the_stored_maps(service, tmp_pat
     out = tmp_path / "maps"
     done = roboearth("fetch", "--server", url, "--environment", "room",
                      "--robot", str(shared_file("xacro/turtlebot3_description")),
-                     "--file", "turtlebot3_description/urdf/turtlebot3_burger.urdf.xacro",
+                     "--file", "urdf/turtlebot3_burger.urdf.xacro",  # inside the folder
                      "--token", token, "-o", str(out))
     assert done.returncode == 0, done.stderr
     assert "base laser base_scan at 0.182 m" in done.stdout

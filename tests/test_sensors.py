@@ -130,8 +130,7 @@ def test_candidates_are_listed_by_robot_info_the_page_and_the_validator(client, 
     printed = cli("robot-info", str(path))
     assert "candidate     hokuyo_link at 0.300 m: taken" in printed
     assert "candidate     front_range at 0.150 m: left, a range sensor" in printed
-    as_json = json.loads(cli("robot-info", str(path), "--json"))
-    assert [c["link"] for c in as_json["laser_candidates"]] == ["front_range", "hokuyo_link"]
+    assert json.loads(cli("robot-info", str(path), "--json"))["laser"]["link"] == "hokuyo_link"
     report = validate_description(description, "sensing.urdf")
     assert {c["link"]: c["taken"] for c in report.laser_candidates} == {"front_range": False, "hokuyo_link": True}
     assert upload_robot(client, auth, description, uid="sensing").status_code == 201

@@ -84,4 +84,8 @@ def mesh_vertices(data: bytes, file_type: str, name: str = "mesh") -> np.ndarray
 
 def distinct_vertices(vertices: np.ndarray) -> np.ndarray:
     """The distinct vertices, rounded to a micrometre (a mesh repeats each vertex ~6 times)."""
-    return np.unique(np.round(np.asarray(vertices, dtype=float), 6), axis=0)
+    micrometres = np.round(np.asarray(vertices, dtype=float).reshape(-1, 3) * 1e6).astype(np.int64)
+    # Each row's 24 bytes as one key: three times faster than np.unique(axis=0).
+    keys = np.ascontiguousarray(micrometres).view(np.dtype((np.void, 24))).ravel()
+    _, first = np.unique(keys, return_index=True)
+    return micrometres[np.sort(first)] / 1e6
