@@ -151,3 +151,12 @@ def test_an_entry_that_inflates_past_its_declared_size_is_stopped(tmp_path):
         extract_package_zip(bytes(archive), tmp_path / "tree", PackageLimits())
     assert error.value.code in ("zip_too_large", "bad_zip")
     assert (tmp_path / "tree" / "pkg" / "data.bin").stat().st_size <= 16
+
+
+def test_the_validation_page_reads_a_package_zip_and_lists_the_candidates(client):
+    archive = zip_of(folder_files(shared_file("xacro/turtlebot3_description"), "turtlebot3_description"))
+    body, content_type = multipart({"file": "turtlebot3_description/urdf/turtlebot3_burger.urdf.xacro"},
+                                   {"description": ("turtlebot3.zip", archive)})
+    page = client.post("/validate", data=body, content_type=content_type).get_data(as_text=True)
+    assert "Report for turtlebot3.zip" in page and 'id="laser-candidates"' in page
+    assert "base_scan" in page and "taken" in page and "360 horizontal sample(s)" in page

@@ -95,7 +95,7 @@ def is_xacro(filename: str | None) -> bool:
 
 
 def parse_xacro_arguments(items: Iterable[str]) -> dict[str, str]:
-    """``name:=value`` (or ``name=value``) items as a dict.
+    """``name:=value`` (or ``name=value``) items as a dict; blank items (an empty form field) are skipped.
 
     Raises
     ------
@@ -104,6 +104,8 @@ def parse_xacro_arguments(items: Iterable[str]) -> dict[str, str]:
     """
     arguments = {}
     for item in items:
+        if not str(item).strip():
+            continue
         name, separator, value = str(item).partition(":=")
         if not separator:
             name, separator, value = str(item).partition("=")
