@@ -81,7 +81,8 @@ def test_the_report_as_json():
     report = validate_description(mobile_srdl(lambda g: set_entry(g, matrix_of(MAST_JOINT), "m01", 0.3)),
                                   "mobile.ttl")
     body = report.to_json()
-    assert set(body) == {"file", "errors", "warnings", "findings"}
+    # Issue 14: the report lists every link the base laser choice considered, with why.
+    assert set(body) == {"file", "errors", "warnings", "findings", "laser_candidates"}
     assert body["file"] == "mobile.ttl"
     assert (body["errors"], body["warnings"]) == (report.errors, report.warnings) == (1, 1)
     for finding in body["findings"]:
