@@ -393,7 +393,7 @@ def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...]
     for warning in answer.get("warnings", []):
         click.echo(f"warning: {warning}", err=True)
     for entry in fetched.maps:
-        click.echo(f"{entry.kind} map: {entry.yaml} and {entry.image} (sha256 checked)")
-    for entry in fetched.maps:
-        click.echo(f"  ROS 2: ros2 run nav2_map_server map_server --ros-args -p yaml_filename:={entry.yaml}")
-        click.echo(f"  ROS 1: rosrun map_server map_server {entry.yaml}")
+        use = "for localization (AMCL)" if entry.kind == "localization" else "for the costmaps"
+        click.echo(f"{entry.kind} map {use}: {entry.yaml} and {entry.image} (sha256 checked)")
+        click.echo(f"  ROS 2: ros2 run nav2_map_server map_server --ros-args -p yaml_filename:={entry.yaml.resolve()}")
+        click.echo(f"  ROS 1: rosrun map_server map_server {entry.yaml.resolve()}")

@@ -121,6 +121,11 @@ def test_the_map_requests_environment_decides_between_scanners(client, auth, roo
     answer = client.post("/api/map-requests", json={"environment": "room", "robot": "twin",
                                                     "joint_positions": {}}).get_json()
     assert answer["laser"]["link"] == "front_laser"
+    # A description attached to a map request is decided by that request's environment.
+    attached = client.post("/api/map-requests", headers=auth, json={
+        "environment": "room", "srdl": FRONT_AND_BACK.decode().replace('name="sensing"', 'name="other"')})
+    assert attached.status_code == 200, attached.get_json()
+    assert attached.get_json()["laser"]["link"] == "front_laser"
 
 
 def test_candidates_are_listed_by_robot_info_the_page_and_the_validator(client, auth, tmp_path):  # noqa: F811
