@@ -83,8 +83,6 @@ def main() -> None:
 
 def packages(shared: Path) -> None:
     """xacro with Collada meshes, and the PR2 package ZIP upload."""
-    import io
-
     import numpy as np
 
     from server.app import create_app
