@@ -101,6 +101,12 @@ HOSTILE = {
                    + "".join(f'<xacro:macro name="m{i + 1}"><xacro:m{i}/><xacro:m{i}/></xacro:macro>' for i in range(24))
                    + "<xacro:m24/>", "xacro_too_large", "macro calls"),
     "dtd": (None, "bad_xacro", "DTD"),
+    "printf_width": ('<link name="${\'%999999999d\' % 1}"/>', "xacro_refused", "'%'"),
+    "sum_lists": ('<link name="${python.sum([[0] * 1000] * 1000, [])}"/>', "xacro_refused", "sums sequences"),
+    "str_of_shared": ('<xacro:property name="s" value="${\'x\' * 100000}"/>'
+                      '<link name="${len(str([s] * 1000))}"/>', "xacro_too_large", "items"),
+    "value_of_shared": ('<xacro:property name="s" value="${\'x\' * 100000}"/><link name="${[s] * 1000}"/>',
+                        "xacro_too_large", "items"),
 }
 
 

@@ -13,9 +13,10 @@ and ``xacro/substitution_args.py``):
   (``'x'.ljust(10**10)``), and ``9**9**9`` runs for ever. Here every expression is parsed
   first and only a small grammar passes (no lambda, no attribute or name starting ``_``,
   attributes only of xacro's namespaces, YAML data and a few pure string and list methods);
-  ``*``, ``**``, ``<<``, ``+`` and ``range`` are checked so that no value passes
-  :data:`MAX_VALUE_LENGTH` items or :data:`MAX_INTEGER_BITS` bits; ``vars``, ``type`` and
-  the combinatorial ``math`` functions are gone; ``load_yaml`` reads only confined files.
+  ``*``, ``**``, ``<<``, ``+``, ``range``, ``sum``, ``str`` and ``repr`` are checked so that
+  no value passes :data:`MAX_VALUE_LENGTH` items or :data:`MAX_INTEGER_BITS` bits, and
+  string formatting with ``%`` or an f-string width is refused; ``vars``, ``type`` and the
+  combinatorial ``math`` functions are gone; ``load_yaml`` reads only confined files.
 - ``$(eval ...)`` is a plain ``eval`` with the builtins (``open`` among them): here it
   goes through the same checked grammar. ``$(env X)`` and ``$(optenv X)`` read the server's
   environment: ``env`` is refused, ``optenv`` gives its default. ``$(find PKG)`` names only
@@ -224,6 +225,9 @@ def _check_expression(text: str) -> ast.Expression:
         if isinstance(name, str) and name.startswith("_"):
             raise XacroRefused(f"the xacro expression {text!r} uses the name {name!r}; names starting "
                                "with '_' are not allowed", code="xacro_refused")
+        if isinstance(node, ast.FormattedValue) and node.format_spec is not None:
+            raise XacroRefused(f"the xacro expression {text!r} uses an f-string format spec, which uploads "
+                               "may not (a width allocates its size)", code="xacro_refused")
         if isinstance(node, (ast.ListComp, ast.GeneratorExp, ast.SetComp, ast.DictComp)):
             if len(node.generators) > 1 or any(
                     isinstance(inner, (ast.ListComp, ast.GeneratorExp, ast.SetComp, ast.DictComp))
@@ -236,7 +240,8 @@ def _check_expression(text: str) -> ast.Expression:
 class _Guarded(ast.NodeTransformer):
     """Routes the operators that can make huge values, and attribute access, through checks."""
 
-    _OPERATORS = {ast.Mult: "_re_mul", ast.Pow: "_re_pow", ast.LShift: "_re_lshift", ast.Add: "_re_add"}
+    _OPERATORS = {ast.Mult: "_re_mul", ast.Pow: "_re_pow", ast.LShift: "_re_lshift", ast.Add: "_re_add",
+                  ast.Mod: "_re_mod"}
 
     def visit_BinOp(self, node: ast.BinOp) -> ast.AST:
         self.generic_visit(node)
@@ -297,6 +302,43 @@ def _re_add(left, right):
     return _sized(left + right)
 
 
+def _re_mod(left, right):
+    if isinstance(left, (str, bytes)):
+        raise XacroRefused("a xacro expression formats a string with '%', which uploads may not "
+                           "(a width allocates its size)", code="xacro_refused")
+    return left % right
+
+
+def _re_sum(values, start=0):
+    if not isinstance(start, (int, float, complex)):
+        raise XacroRefused("a xacro expression sums sequences, which uploads may not", code="xacro_refused")
+    return _sized(sum(values, start))
+
+
+def _text_size(value, budget: int = MAX_VALUE_LENGTH) -> int:
+    """An upper estimate of ``str(value)``'s length, stopping once past ``budget``."""
+    if isinstance(value, (str, bytes)):
+        return len(value) + 2
+    if isinstance(value, dict):
+        value = [item for pair in value.items() for item in pair]
+    if isinstance(value, (list, tuple, set, frozenset, range)):
+        total = 2
+        for item in value:
+            total += _text_size(item, budget - total) + 2
+            if total > budget:
+                break
+        return total
+    return 64  # numbers: Python refuses ints of more than 4300 digits as text anyway
+
+
+def _text_guard(convert):
+    def checked(value=""):
+        if _text_size(value) > MAX_VALUE_LENGTH:
+            _too_long(_text_size(value))
+        return convert(value)
+    return checked
+
+
 def _too_long(length: int):
     raise XacroRefused(f"a xacro expression makes a value of {length} items; the limit is "
                        f"{MAX_VALUE_LENGTH}", code="xacro_too_large")
@@ -335,12 +377,16 @@ def _patched(xacro, state: _Expansion):
         "safe_eval", "eval_extension", "get_include_files", "parse", "handle_macro_call",
         "is_valid_name", "_global_symbols")}
     guards = {"_re_mul": _re_mul, "_re_pow": _re_pow, "_re_lshift": _re_lshift, "_re_add": _re_add,
+              "_re_mod": _re_mod,
               "_re_attribute": _attribute_guard((xacro.NameSpace, xacro.YamlDictWrapper, xacro.YamlListWrapper))}
 
     def safe_eval(expression, symbols, local_symbols=None):
         code = compile(_check_expression(str(expression)), "<expression>", "eval")
         symbols.update(__builtins__=guards)
-        return _sized(eval(code, symbols, local_symbols))  # noqa: S307 - the checked grammar above
+        value = _sized(eval(code, symbols, local_symbols))  # noqa: S307 - the checked grammar above
+        if isinstance(value, (list, tuple, set, frozenset, dict)) and _text_size(value) > MAX_VALUE_LENGTH:
+            _too_long(_text_size(value))  # xacro writes the value out as text
+        return value
 
     def load_yaml(filename):
         path = state.check_file(Path(xacro.abs_filename_spec(str(filename))))
@@ -469,5 +515,9 @@ def _restricted_symbols(xacro, load_yaml) -> dict:
             dict.pop(table, name, None)
         if "range" in table:
             dict.__setitem__(table, "range", _re_range)
+        # str() and repr() of a container of shared long strings would write each copy out.
+        for name, guarded in (("sum", _re_sum), ("str", _text_guard(str)), ("repr", _text_guard(repr))):
+            if name in table:
+                dict.__setitem__(table, name, guarded)
     dict.__setitem__(symbols["xacro"], "load_yaml", load_yaml)
     return symbols
