@@ -225,7 +225,7 @@ def _sensor_kind(model: RobotModel, name: str) -> tuple[str | None, str]:
     if link.sensor in ("scanner", "range"):
         return link.sensor, link.sensor_note
     match = RANGE_NAME.search(name)
-    if match:
+    if match and not DEPTH_CAMERA_NAME.search(name):  # a Kinect's "ir" camera is no range sensor
         return "range", f"named as a range sensor ({match.group(0)})"
     if not (link.is_laser or LASER_NAME.search(name)):
         return None, ""

@@ -120,7 +120,8 @@ def read_urdf(data: bytes, *, source: Path | None = None,
                 _read_gazebo_sensor(sensor, links[reference])
 
     if unreadable:
-        listed = "; ".join(unreadable[:5]) + ("; ..." if len(unreadable) > 5 else "")
+        files = list(dict.fromkeys(unreadable))  # a mesh is often named by several links
+        listed = "; ".join(files[:5]) + ("; ..." if len(files) > 5 else "")
         warnings.append(f"{len(unreadable)} collision mesh(es) could not be found or read ({listed}); "
                         "their extent is unknown and left out of the bounding box"
                         + ("" if meshes is not None else
