@@ -42,6 +42,7 @@ def test_the_wheel_carries_the_ontologies_and_queries(installed):
     assert "queries/environments.rq" in names
     assert "server/templates/home.html" in names
     assert "server/static/vendor/codemirror/codemirror.js" in names
+    assert "roboearth/client.py" in names and "queries/robot-notes.rq" in names  # the robot's side (issue 14)
 
 
 def _free_port() -> int:
