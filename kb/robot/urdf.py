@@ -91,6 +91,7 @@ def read_urdf(data: bytes, *, source: Path | None = None,
     name = root.get("name") or "robot"
     warnings: list[str] = []
     unreadable: list[str] = []
+    mesh_cache: dict[Path, np.ndarray] = {}  # one read per file: PR2 names its caster mesh 4 times
     if meshes is None and (source is not None or package_paths):
         def meshes(filename: str) -> Path | None:
             return find_mesh(filename, source, package_paths or {})
@@ -103,7 +104,7 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         link = Link(link_name)
         for index, collision in enumerate(element.findall("collision")):
             shape = _read_shape(collision, f"collision {index} of link {link_name!r}", meshes,
-                                unreadable)
+                                unreadable, mesh_cache)
             if shape is not None:
                 link.shapes.append(shape)
         links[link_name] = link
@@ -330,7 +331,7 @@ def _read_joint(element) -> Joint:
 
 
 def _read_shape(collision, where: str, meshes: MeshResolver | None,
-                unreadable: list[str]) -> Shape | None:
+                unreadable: list[str], mesh_cache: dict) -> Shape | None:
     geometry = collision.find("geometry")
     if geometry is None or len(geometry) == 0:
         raise BadInput(f"{where} has no <geometry>", code="bad_urdf")
@@ -353,7 +354,9 @@ def _read_shape(collision, where: str, meshes: MeshResolver | None,
             unreadable.append(f"{filename} (not found)")
         elif path is not None:
             try:
-                shape.points = distinct_vertices(read_mesh_vertices(path) * np.asarray(scale))
+                if path not in mesh_cache:
+                    mesh_cache[path] = read_mesh_vertices(path)
+                shape.points = distinct_vertices(mesh_cache[path] * np.asarray(scale))
             except MeshUnreadable as error:
                 unreadable.append(f"{filename} ({error})")
             else:
