@@ -160,3 +160,24 @@ def test_the_validation_page_reads_a_package_zip_and_lists_the_candidates(client
     page = client.post("/validate", data=body, content_type=content_type).get_data(as_text=True)
     assert "Report for turtlebot3.zip" in page and 'id="laser-candidates"' in page
     assert "base_scan" in page and "taken" in page and "360 horizontal sample(s)" in page
+
+
+def test_a_zip_of_several_packages_resolves_find_across_them(client, auth):  # noqa: F811
+    xmlns = 'xmlns:xacro="http://ros.org/wiki/xacro"'
+    manifest = '<?xml version="1.0"?><package format="2"><name>{}</name></package>'
+    archive = zip_of({
+        "src/robot_description/package.xml": manifest.format("robot_description").encode(),
+        "src/robot_description/urdf/robot.urdf.xacro": (
+            f'<robot name="two" {xmlns}><xacro:include filename="$(find sensor_kit)/urdf/lidar.xacro"/>'
+            '<link name="base_footprint"/><xacro:lidar parent="base_footprint" z="0.4"/></robot>').encode(),
+        # The folder's name is not the package's: package.xml says which package it is.
+        "src/kit/package.xml": manifest.format("sensor_kit").encode(),
+        "src/kit/urdf/lidar.xacro": (
+            f'<robot {xmlns}><xacro:macro name="lidar" params="parent z"><link name="lidar_link"/>'
+            '<joint name="lidar_joint" type="fixed"><parent link="${parent}"/><child link="lidar_link"/>'
+            '<origin xyz="0 0 ${z}"/></joint></xacro:macro></robot>').encode(),
+    })
+    response = upload_package(client, auth, archive, "src/robot_description/urdf/robot.urdf.xacro", "two")
+    assert response.status_code == 201, response.get_json()
+    assert response.get_json()["laser"] == {"link": "lidar_link", "iri": response.get_json()["laser"]["iri"],
+                                            "height": pytest.approx(0.4)}
