@@ -115,3 +115,21 @@ class CorruptData(RoboEarthError):
 
     status = 500
     code = "corrupt_data"
+
+
+class StoreUnavailable(RoboEarthError):
+    """The store failed or cannot be opened: the service's fault, not the caller's (503)."""
+
+    status = 503
+    code = "store_unavailable"
+
+
+class Overloaded(RoboEarthError):
+    """Too many public queries are waiting already; try again after ``retry_after`` seconds (503)."""
+
+    status = 503
+    code = "query_queue_full"
+
+    def __init__(self, message: str, *, retry_after: int, code: str | None = None) -> None:
+        super().__init__(message, code=code)
+        self.retry_after = retry_after  #: seconds, sent as the Retry-After header

@@ -15,7 +15,6 @@ from kb.sparql.named import NamedQuery, load_named_queries
 from kb.sparql.workers import QueryJob, QueryWorkerPool
 from kb.sparql.results import Answer, negotiate
 from kb.settings import Settings
-from kb.sparql.checks import looks_like_update
 from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer
 from kb.tokens import TokenRegistry
 
@@ -109,7 +108,7 @@ class KnowledgeBase:
     def uid_of(self, iri: str, kind: str) -> str | None:
         """The uid in ``iri`` if it is one of ours of ``kind``, else ``None``."""
         prefix = f"{self.settings.base_iri}{kind}/"
-        if iri.startswith(prefix) and UID_PATTERN.match(iri[len(prefix):]):
+        if iri.startswith(prefix) and UID_PATTERN.fullmatch(iri[len(prefix):]):
             return iri[len(prefix):]
         return None
 
@@ -162,26 +161,29 @@ class KnowledgeBase:
         the default graph is the union of all graphs (or the query's own ``FROM``).
 
         On the on-disk store the query runs in a worker process that is killed at the
-        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped. On
-        the in-memory store (tests) or with ``query_workers = 0`` it runs in the calling
-        thread, and the time limit is only checked as the answer is written.
+        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped; it
+        waits for a worker in the bounded queue, under the share of the client named by
+        :data:`kb.sparql.workers.QUERY_CLIENT`. On the in-memory store (tests) or with
+        ``query_workers = 0`` it runs in the calling thread, and the time limit is only
+        checked as the answer is written.
 
         Raises
         ------
         BadInput
-            Empty query, an update, a syntax error, a bad graph IRI, too many rows.
+            Empty query, an update, SERVICE, a syntax error, a bad graph IRI, too many rows.
         NotAcceptable
             No format the caller accepts fits the answer.
+        Overloaded
+            Every worker is busy and the queue (or this client's share of it) is full.
         QueryTimeout
             The time limit passed; the work has been stopped.
         QueryTooLarge
-            The query's worker passed the memory limit; the work has been stopped.
+            The query's worker grew past the memory limit; the work has been stopped.
+        StoreUnavailable
+            The store failed (even after reopening a read-only handle once).
         """
         if not isinstance(text, str) or not text.strip():
             raise BadInput("the query is empty", code="empty_query")
-        if looks_like_update(text):
-            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
-                           code="update_refused")
         formats = negotiate(accept, format_hints)
         # Relative IRIs resolve against the service's base (Protocol: "MAY be the endpoint").
         limits = {"row_limit": self.settings.query_row_limit,
@@ -208,7 +210,9 @@ class KnowledgeBase:
             if self._query_workers is None:
                 self._query_workers = QueryWorkerPool(
                     path, self.settings.query_workers,
-                    memory_limit_mib=self.settings.query_memory_limit)
+                    memory_limit_mib=self.settings.query_memory_limit,
+                    queue_size=self.settings.query_queue,
+                    client_share=self.settings.query_client_share)
             return self._query_workers
 
     def close(self) -> None:

@@ -58,6 +58,13 @@ def _probability(text: str) -> float:
     return value
 
 
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"expected a fraction in (0, 1], got {text!r}")
+    return value
+
+
 def _non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0 or value == float("inf"):
@@ -85,8 +92,17 @@ SETTINGS: tuple[Setting, ...] = (
             "killed and replaced when a query passes the time limit; 0 runs queries in the "
             "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
     Setting("query_memory_limit", 1024,
-            "MiB of memory a query worker may hold before its query is stopped (checked every "
-            "0.1 s); 0 for no limit.", _non_negative_int),
+            "MiB by which one query may grow its worker's resident memory (over what the "
+            "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "
+            "limit.", _non_negative_int),
+    Setting("query_queue", 2,
+            "Public SPARQL queries that may wait for a busy query worker; one more is refused "
+            "at once with 503 and Retry-After. Each waiting query holds a server thread: keep "
+            "query_workers + query_queue below the server's threads (gunicorn --threads), so "
+            "that health checks, downloads and pages always find one.", _non_negative_int),
+    Setting("query_client_share", 0.5,
+            "Fraction of the query workers, and of the queue's places, that one client (a "
+            "write token, else an address) may hold at once (at least one of each).", _share),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("occupancy_threshold", 0.5,

@@ -6,11 +6,13 @@ import atexit
 from collections.abc import Mapping
 from typing import Any
 
-from flask import Flask, current_app, jsonify
+from flask import Flask, current_app, jsonify, request
 
 import kb
+from kb.errors import Forbidden, Unauthorized
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
+from kb.sparql.workers import QUERY_CLIENT
 from server.errors import register_error_handlers
 
 _EXTENSION = "roboearth"
@@ -24,6 +26,16 @@ def init_knowledge_base(app: Flask, knowledge_base: KnowledgeBase) -> None:
 def current_kb() -> KnowledgeBase:
     """The knowledge base of the application handling the current request."""
     return current_app.extensions[_EXTENSION]
+
+
+def _client_name() -> str:
+    authorization = request.headers.get("Authorization")
+    if authorization:
+        try:
+            return "token:" + current_kb().tokens.authenticate(authorization)
+        except (Unauthorized, Forbidden):
+            pass
+    return f"address:{request.remote_addr}"
 
 
 def create_app(config: Mapping[str, Any] | None = None) -> Flask:
@@ -57,6 +69,13 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     app.register_blueprint(sparql)
     app.register_blueprint(ui)
     register_error_handlers(app)
+
+    @app.before_request
+    def name_the_client():
+        # Public queries are shared out per client (kb.sparql.workers): by write token when
+        # the request carries a valid one, else by address. An invalid token names nobody,
+        # or a client could be a new one with every request.
+        QUERY_CLIENT.set(_client_name())
 
     @app.get("/openapi.json")
     def openapi():

@@ -26,6 +26,9 @@ def register_error_handlers(app: Flask) -> None:
     def knowledge_base_error(error: RoboEarthError):
         response = jsonify(error.to_json())
         response.status_code = error.status
+        retry_after = getattr(error, "retry_after", None)
+        if retry_after is not None:  # Overloaded: when a worker is likely to be free again
+            response.headers["Retry-After"] = str(retry_after)
         return response
 
     @app.errorhandler(HTTPException)

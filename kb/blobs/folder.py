@@ -17,7 +17,7 @@ from pathlib import Path
 
 from kb.errors import CorruptData, NotFound
 
-_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_SHA256 = re.compile(r"[0-9a-f]{64}")  # matched whole (fullmatch)
 
 
 def sha256_hex(data: bytes) -> str:
@@ -90,7 +90,7 @@ class BlobStore:
 
     def path(self, digest: str) -> Path:
         """Where the blob ``digest`` lives (whether or not it exists)."""
-        if not _SHA256.match(digest):
+        if not _SHA256.fullmatch(digest):
             raise NotFound(f"not a sha256 name: {digest!r}")
         return self.root / digest[:2] / digest
 

@@ -1,52 +1,170 @@
-"""Checks of a public query's text: an update, a SERVICE call, a stated dataset."""
+"""What a caller's query may not do, decided on the parsed query.
+
+A public query may not call ``SERVICE`` (Oxigraph would fetch the remote endpoint: the
+server would send HTTP requests anywhere the caller names and quote the reply back) and
+may not be an update. Whether it states its own dataset (``FROM`` / ``FROM NAMED``)
+decides what its default graph is. All three are read from the query as rdflib's SPARQL
+1.1 parser builds it (:func:`rdflib.plugins.sparql.parser.parseQuery`), never by scanning
+the text: a keyword inside an IRI, a string, a comment or an escape is then no keyword,
+and one hidden behind an escape is still one.
+
+Parsing costs milliseconds (pyparsing), which the endpoint cannot pay on every short
+query, so it is skipped when it cannot matter: SPARQL keywords are ASCII letters matched
+without case, and the only escapes that could spell one are the code point escapes
+``\\uXXXX`` / ``\\UXXXXXXXX`` (SPARQL 1.1 section 19.2: rdflib expands them everywhere
+before parsing; Oxigraph only inside IRIs, names and strings, so for it a keyword is always
+plain letters). So a text that, with those escapes expanded everywhere (again and again,
+in case one spells another) and case folded, holds neither ``service`` nor ``from`` has
+no SERVICE and no dataset clause for either parser. Every other text is parsed. A text rdflib
+cannot parse is refused (a disagreement between the two parsers refuses, it never calls
+out), and the query workers have no network at all (:mod:`kb.sparql.workers`).
+"""
 
 from __future__ import annotations
 
 import re
+import threading
+from dataclasses import dataclass
+from functools import lru_cache
+
+from kb.errors import BadInput
+
+__all__ = ["QueryShape", "check_public_query", "is_update", "refuse_update"]
+
+_CODE_POINT_ESCAPE = re.compile(r"\\u([0-9A-Fa-f]{4})|\\U([0-9A-Fa-f]{8})")
+#: Lower-case words whose absence (after escapes and case folding) proves there is nothing
+#: to check: the keyword SERVICE and the FROM of a dataset clause.
+_NEEDS_PARSING = ("service", "from")
+#: Texts up to this many characters have their verdict kept (by text), the rest are parsed
+#: each time: a cache of long texts would hold megabytes.
+_CACHED_TEXT = 8192
+# pyparsing keeps parser state in the grammar objects: one parse at a time per process
+# (the query workers are single-threaded; the in-thread path shares this lock).
+_PARSING = threading.Lock()
+
+_SERVICE_REFUSED = "SERVICE is not allowed here: the endpoint answers from its own store only"
+_UPDATE_REFUSED = "SPARQL Update is not allowed here: this endpoint is read-only"
 
 
-_UPDATE_KEYWORDS = re.compile(
-    r"^\s*(INSERT|DELETE|LOAD|CLEAR|CREATE|DROP|COPY|MOVE|ADD|WITH)\b", re.IGNORECASE)
-_PROLOGUE = re.compile(r"^\s*(#[^\n]*\n|PREFIX\s+[^\s:]*:\s*<[^>]*>|BASE\s*<[^>]*>)", re.IGNORECASE)
+@dataclass(frozen=True)
+class QueryShape:
+    """What the endpoint needs to know of an admitted query."""
+
+    states_its_dataset: bool  #: it has FROM or FROM NAMED clauses
 
 
-def looks_like_update(text: str) -> bool:
-    """True if ``text`` is a SPARQL Update rather than a query.
+_PLAIN = QueryShape(states_its_dataset=False)
 
-    Only used to give a clear refusal: the read-only entry point never hands text to
-    an update method, so a text this misses still cannot change anything.
+
+def check_public_query(text: str) -> QueryShape:
+    """Admit ``text`` as a public, read-only query, or refuse it.
+
+    Raises
+    ------
+    BadInput
+        ``service_refused``: the query has a ``SERVICE`` pattern anywhere (a nested group,
+        ``OPTIONAL``, ``EXISTS``, a sub-select ...); ``update_refused``: it is an update;
+        ``sparql_syntax``: it may name SERVICE or FROM and the parser cannot read it (or it
+        nests too deeply to read).
     """
-    rest = text
+    if not _may_name(_expanded(text)):
+        return _PLAIN
+    if len(text) <= _CACHED_TEXT:
+        verdict = _cached_verdict(text)
+    else:
+        verdict = _verdict(text)
+    if isinstance(verdict, BadInput):
+        raise BadInput(verdict.message, code=verdict.code)
+    return verdict
+
+
+def is_update(text: str) -> bool:
+    """True if rdflib's parser reads ``text`` as a SPARQL Update.
+
+    For the refusal's message only: the store's query entry point never runs an update
+    (Oxigraph answers it with a syntax error), so a text this misses changes nothing.
+    """
+    from rdflib.plugins.sparql import parser
+
+    with _PARSING:
+        try:
+            parser.parseUpdate(text)
+        except Exception:  # pyparsing's ParseException, RecursionError, a bad escape ...
+            return False
+    return True
+
+
+def refuse_update() -> BadInput:
+    """The one refusal of an update sent as a query."""
+    return BadInput(_UPDATE_REFUSED, code="update_refused")
+
+
+def _expanded(text: str) -> str:
+    # Expanding may make a new escape out of an expanded backslash: repeat until nothing
+    # changes (a text can only shrink, so this ends).
     while True:
-        match = _PROLOGUE.match(rest)
-        if not match:
-            break
-        rest = rest[match.end():]
-    return bool(_UPDATE_KEYWORDS.match(rest))
+        expanded = _CODE_POINT_ESCAPE.sub(_code_point, text)
+        if expanded == text:
+            return expanded.casefold()
+        text = expanded
 
 
-# IRIs, long and short strings, escapes in prefixed names (``ex:a\#b``, ``ex:a\'b``) and
-# comments: the parts of a query where a keyword is not one. An escape is consumed before a
-# ``#`` or a quote it escapes could be taken for a comment or a string (which would hide
-# what follows from the check while the parser still reads it).
-_NOT_SYNTAX = re.compile(
-    r"<[^<>\"{}|^`\\\s]*>"
-    r"|\\."
-    r"|'''(?:[^\\]|\\.)*?'''"
-    r'|"""(?:[^\\]|\\.)*?"""'
-    r"|'(?:[^'\\\n]|\\.)*'"
-    r'|"(?:[^"\\\n]|\\.)*"'
-    r"|#[^\n]*", re.DOTALL)
-_SERVICE = re.compile(r"\bSERVICE\b", re.IGNORECASE)
-_FROM = re.compile(r"\bFROM\b", re.IGNORECASE)
+def _code_point(match: re.Match) -> str:
+    value = int(match.group(1) or match.group(2), 16)
+    return chr(value) if value <= 0x10FFFF else "\ufffd"
 
 
-def calls_a_service(text: str) -> bool:
-    """True if ``text`` uses ``SERVICE``: Oxigraph would fetch the remote endpoint, so a
-    public query could make the server send HTTP requests anywhere."""
-    return bool(_SERVICE.search(_NOT_SYNTAX.sub(" ", text)))
+def _may_name(folded: str) -> bool:
+    return any(word in folded for word in _NEEDS_PARSING)
 
 
-def states_its_dataset(text: str) -> bool:
-    """True if ``text`` has ``FROM`` or ``FROM NAMED`` clauses (the only use of ``FROM``)."""
-    return bool(_FROM.search(_NOT_SYNTAX.sub(" ", text)))
+@lru_cache(maxsize=512)
+def _cached_verdict(text: str) -> QueryShape | BadInput:
+    return _verdict(text)
+
+
+def _verdict(text: str) -> QueryShape | BadInput:
+    """The shape of ``text`` as rdflib parses it, or the refusal (returned, so that the
+    cache keeps refusals too)."""
+    from pyparsing import ParseBaseException
+    from rdflib.plugins.sparql import parser
+
+    with _PARSING:
+        try:
+            parsed = parser.parseQuery(text)
+        except RecursionError:
+            return BadInput("the query nests too deeply to be checked", code="sparql_syntax")
+        except (ParseBaseException, ValueError) as error:
+            failure = error
+        else:
+            failure = None
+    if failure is not None:
+        if is_update(text):
+            return refuse_update()
+        return BadInput(f"SPARQL syntax error (the endpoint reads every query that may name "
+                        f"SERVICE or FROM with rdflib's SPARQL 1.1 parser): {failure}",
+                        code="sparql_syntax")
+    names = _pattern_names(parsed)
+    if "ServiceGraphPattern" in names:
+        return BadInput(_SERVICE_REFUSED, code="service_refused")
+    return QueryShape(states_its_dataset="DatasetClause" in names)
+
+
+def _pattern_names(parsed) -> set[str]:
+    """The names of every node of rdflib's parse tree (``ServiceGraphPattern``,
+    ``DatasetClause``, ``SubSelect`` ...), however deep."""
+    from pyparsing import ParseResults
+    from rdflib.plugins.sparql.parserutils import CompValue
+
+    names: set[str] = set()
+    pending = [parsed]
+    while pending:
+        node = pending.pop()
+        if isinstance(node, CompValue):
+            names.add(node.name)
+            pending.extend(node.values())
+        elif isinstance(node, (ParseResults, list, tuple)):
+            pending.extend(node)
+        elif isinstance(node, dict):
+            pending.extend(node.values())
+    return names

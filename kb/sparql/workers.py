@@ -16,6 +16,21 @@ taken when it is opened, so every job carries the writer's :attr:`OxigraphStore.
 and a worker reopens its handle (a few milliseconds) when that has moved: a query sees
 every write that finished before it was sent.
 
+Workers cannot outlive the server or reach the network. Each asks the kernel to kill it
+when the thread that started it ends (``PR_SET_PDEATHSIG``; all workers are started by one
+thread the pool owns, so that is when the pool's process ends, SIGKILL included), and
+moves into a network namespace of its own (``unshare(CLONE_NEWNET)``: only a loopback
+interface that is down), so even a SERVICE call that got past
+:func:`kb.sparql.checks.check_public_query` cannot connect anywhere. Where either is not
+available (not Linux, no privilege for a namespace) the worker logs it when it starts.
+
+Admission: a query takes a worker if one is free, else waits in a queue of at most
+``queue_size`` places and is refused at once (:class:`kb.errors.Overloaded`, 503 with
+``Retry-After``) when that is full. One client (the server names it by token or address,
+see :data:`QUERY_CLIENT`) holds at most ``client_share`` of the workers and of the queue's
+places; past its share its queries wait for its own to end while other clients' go
+first. The time limit starts when the worker takes the query, not while it waits.
+
 The pool is started on the first query, not with the server, and :meth:`close` ends every
 worker. The in-memory store cannot be shared with another process; the knowledge base
 then runs queries in its own threads with only the cooperative limit (see
@@ -24,24 +39,34 @@ then runs queries in its own threads with only the cooperative limit (see
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import logging
+import math
 import os
 import pickle
 import select
+import signal
 import struct
 import subprocess
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
+from concurrent.futures import ThreadPoolExecutor
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 
 import kb.errors
-from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError
+from kb.errors import Overloaded, QueryTimeout, QueryTooLarge, RoboEarthError, StoreUnavailable
 from kb.sparql.results import Answer, Negotiated
 
 log = logging.getLogger(__name__)
+
+#: Who is asking, for the per-client share of the workers: the server sets it for each
+#: request (``token:NAME`` or ``address:IP``); callers outside a request share one name.
+QUERY_CLIENT: ContextVar[str] = ContextVar("query_client", default="local")
 
 _HEADER = struct.Struct("!Q")
 
@@ -71,41 +96,77 @@ class QueryJob:
 class QueryWorkerPool:
     """At most ``size`` worker processes answering queries on the store at ``store_path``.
 
-    Thread-safe: each request thread takes an idle worker (or starts one, up to ``size``),
-    hands it the job and waits for its answer until the job's time limit.
+    Thread-safe: each request thread is admitted (see the module's docstring), takes an
+    idle worker (or starts the pool), hands it the job and waits for its answer until the
+    job's time limit.
+
+    Parameters
+    ----------
+    memory_limit_mib:
+        How much a worker's resident memory may grow while it answers one query (0: no
+        limit).
+    queue_size:
+        Most queries waiting for a worker; one more is refused at once.
+    client_share:
+        Fraction (0, 1] of the workers, and of the queue's places, one client may hold.
     """
 
-    def __init__(self, store_path: str | Path, size: int, *, memory_limit_mib: int = 0) -> None:
+    def __init__(self, store_path: str | Path, size: int, *, memory_limit_mib: int = 0,
+                 queue_size: int = 0, client_share: float = 1.0) -> None:
         if size < 1:
             raise ValueError(f"a query worker pool needs at least one worker, got {size}")
+        if not 0 < client_share <= 1:
+            raise ValueError(f"a client's share of the workers is in (0, 1], got {client_share}")
         self.store_path = Path(store_path)
         self.size = size
         self.memory_limit_mib = memory_limit_mib  #: 0: no limit
+        self.queue_size = queue_size
+        self.workers_per_client = max(1, math.floor(client_share * size))
+        self.places_per_client = max(1, math.floor(client_share * queue_size)) if queue_size else 0
         self._idle: deque[_Worker] = deque()
         self._all: set[_Worker] = set()
         self._changed = threading.Condition()
         self._closed = False
+        self._waiting: deque[tuple[object, str]] = deque()  # (ticket, client), first come first
+        self._held: Counter[str] = Counter()  # client -> workers it holds
+        # Every worker is started by this one thread: a worker's parent-death signal fires
+        # when the thread that started it ends, and this one lives as long as the pool.
+        self._spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="query-workers")
         self.killed = 0  #: workers ended for running past the time limit (for tests, figures)
 
-    def answer(self, job: QueryJob) -> Answer:
-        """The serialised answer to ``job``, within ``job.time_limit`` seconds.
+    def answer(self, job: QueryJob, client: str | None = None) -> Answer:
+        """The serialised answer to ``job``, within ``job.time_limit`` seconds of a worker
+        taking it; ``client`` (:data:`QUERY_CLIENT` if omitted) names who asks.
 
         Raises
         ------
+        Overloaded
+            The queue is full, or this client holds its share of its places already.
         QueryTimeout
-            No worker became free, or the worker did not answer, within the time limit;
-            a worker that did not answer has been killed.
+            The worker did not answer within the time limit and has been killed.
         QueryTooLarge
-            The worker's resident memory passed ``memory_limit_mib``; it has been killed.
+            The worker's memory grew past ``memory_limit_mib``; it has been killed.
         RoboEarthError
-            Whatever the store raised for the query (``BadInput``, ``NotAcceptable`` ...),
-            re-raised here with its class, code and message.
+            Whatever the store raised for the query (``BadInput``, ``NotAcceptable``,
+            ``StoreUnavailable`` ...), re-raised here with its class, code and message.
         """
-        deadline = time.monotonic() + job.time_limit
-        worker = self._take(deadline, job.generation)
+        client = QUERY_CLIENT.get() if client is None else client
+        worker = self._admit(client, job)
         try:
+            return self._answer_on(worker, job)
+        finally:
+            with self._changed:
+                self._held[client] -= 1
+                if not self._held[client]:
+                    del self._held[client]
+                self._changed.notify_all()
+
+    def _answer_on(self, worker: _Worker, job: QueryJob) -> Answer:
+        deadline = time.monotonic() + job.time_limit
+        try:
+            baseline = worker.resident_mib()
             worker.send(job)
-            reply = worker.receive(deadline + _GRACE, self.memory_limit_mib)
+            reply = worker.receive(deadline + _GRACE, self.memory_limit_mib, baseline)
         except OSError as error:  # the worker died under us (killed by the kernel?)
             self._discard(worker, job.generation)
             raise RoboEarthError(f"a query worker failed: {error}", code="query_worker_failed") from None
@@ -118,7 +179,7 @@ class QueryWorkerPool:
                 self.killed += 1
             if reply is _OVER_MEMORY:
                 raise QueryTooLarge(f"the query needed more than {self.memory_limit_mib} MiB "
-                                    "and was stopped")
+                                    "(setting ROBOEARTH_QUERY_MEMORY_LIMIT) and was stopped")
             raise QueryTimeout(f"the query ran past the time limit of {job.time_limit:g} s "
                                "and was stopped")
         self._give_back(worker)
@@ -148,29 +209,68 @@ class QueryWorkerPool:
             self._changed.notify_all()
         for worker in workers:
             worker.stop(kill=worker not in idle)
+        self._spawner.shutdown(wait=False)
 
     # -- the pool ---------------------------------------------------------------------
 
-    def _take(self, deadline: float, generation: int) -> _Worker:
+    def _admit(self, client: str, job: QueryJob) -> _Worker:
+        """A worker for ``client``'s query, once it is this query's turn."""
+        ticket = object()
         with self._changed:
-            while True:
-                if self._closed:
-                    raise RoboEarthError("the knowledge base is closed", code="closed")
-                if self._idle:
-                    return self._idle.pop()
-                if len(self._all) < self.size:
-                    # Start the whole pool at once: spawning is cheap (the imports happen
-                    # in the children, in parallel), and a second query arriving while
-                    # the first runs should find a worker that is already warm.
-                    new = [_Worker.start(self.store_path, generation)
-                           for _ in range(self.size - len(self._all))]
-                    self._all.update(new)
-                    self._idle.extendleft(new[1:])
-                    return new[0]
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise QueryTimeout(f"all {self.size} query workers stayed busy past the time limit")
-                self._changed.wait(remaining)
+            self._check_open()
+            if self._may_take(client, ahead_of=len(self._waiting)):
+                return self._take(client, job.generation)
+            mine = sum(1 for _, waiting in self._waiting if waiting == client)
+            if len(self._waiting) >= self.queue_size or mine >= self.places_per_client:
+                raise Overloaded(
+                    f"all {self.size} query workers are busy and "
+                    + (f"the queue's {self.queue_size} places are taken"
+                       if len(self._waiting) >= self.queue_size else
+                       f"this client holds its {self.places_per_client} places in the queue")
+                    + "; try again later (settings ROBOEARTH_QUERY_QUEUE, ROBOEARTH_QUERY_CLIENT_SHARE)",
+                    retry_after=max(1, math.ceil(job.time_limit)))
+            self._waiting.append((ticket, client))
+            try:
+                while True:
+                    self._changed.wait()
+                    self._check_open()
+                    position = next(index for index, (waiting, _) in enumerate(self._waiting)
+                                    if waiting is ticket)
+                    if self._may_take(client, ahead_of=position):
+                        return self._take(client, job.generation)
+            finally:
+                self._waiting = deque(entry for entry in self._waiting if entry[0] is not ticket)
+                self._changed.notify_all()
+
+    def _may_take(self, client: str, *, ahead_of: int) -> bool:
+        """Whether ``client`` may take a worker now, no eligible query of the first
+        ``ahead_of`` waiting ones being before it (one whose client is at its share is
+        passed over)."""
+        if not (self._idle or len(self._all) < self.size):
+            return False
+        if self._held[client] >= self.workers_per_client:
+            return False
+        return not any(self._held[waiting] < self.workers_per_client
+                       for _, waiting in list(self._waiting)[:ahead_of])
+
+    def _take(self, client: str, generation: int) -> _Worker:
+        self._held[client] += 1
+        if self._idle:
+            return self._idle.pop()
+        # Start the whole pool at once: spawning is cheap (the imports happen in the
+        # children, in parallel), and a second query arriving while the first runs should
+        # find a worker that is already warm.
+        new = [self._start(generation) for _ in range(self.size - len(self._all))]
+        self._all.update(new)
+        self._idle.extendleft(new[1:])
+        return new[0]
+
+    def _start(self, generation: int) -> _Worker:
+        return self._spawner.submit(_Worker.start, self.store_path, generation).result()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RoboEarthError("the knowledge base is closed", code="closed")
 
     def _give_back(self, worker: _Worker) -> None:
         with self._changed:
@@ -179,7 +279,7 @@ class QueryWorkerPool:
             else:
                 stop = False
                 self._idle.append(worker)  # most recently used is taken first: warm caches
-                self._changed.notify()
+                self._changed.notify_all()
         if stop:
             worker.stop(kill=False)
 
@@ -189,10 +289,10 @@ class QueryWorkerPool:
             self._all.discard(worker)
             if not self._closed:
                 # Replace it at once, so the pool is warm again by the next query.
-                replacement = _Worker.start(self.store_path, generation)
+                replacement = self._start(generation)
                 self._all.add(replacement)
                 self._idle.appendleft(replacement)
-            self._changed.notify()
+            self._changed.notify_all()
 
 
 class _Worker:
@@ -208,7 +308,8 @@ class _Worker:
         # directory first on sys.path, so the worker runs the server's own code whether
         # that is installed or a source tree.
         process = subprocess.Popen(
-            [sys.executable, "-m", "kb.sparql.workers", str(store_path.resolve()), str(generation)],
+            [sys.executable, "-m", "kb.sparql.workers", str(store_path.resolve()), str(generation),
+             str(os.getpid())],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, cwd=_ROOT,
             start_new_session=True)  # a Ctrl-C meant for the server is not the workers'
         return cls(process)
@@ -216,9 +317,11 @@ class _Worker:
     def send(self, job: QueryJob) -> None:
         _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
 
-    def receive(self, deadline: float, memory_limit_mib: int = 0):
+    def receive(self, deadline: float, memory_limit_mib: int = 0, baseline_mib: float = 0.0):
         """The worker's reply; ``None`` if none began to arrive before ``deadline``;
-        ``_OVER_MEMORY`` if the worker's resident memory passed ``memory_limit_mib``."""
+        ``_OVER_MEMORY`` if the worker's resident memory grew past ``baseline_mib`` by
+        more than ``memory_limit_mib`` (what it held before the query, its imports and
+        caches, is not the query's)."""
         # poll, not select: a busy server's descriptors may be numbered past FD_SETSIZE.
         poller = select.poll()
         poller.register(self.process.stdout, select.POLLIN | select.POLLHUP | select.POLLERR)
@@ -229,7 +332,7 @@ class _Worker:
             wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
             if poller.poll(max(1, int(wait * 1000))):
                 break
-            if memory_limit_mib and self.resident_mib() > memory_limit_mib:
+            if memory_limit_mib and self.resident_mib() - baseline_mib > memory_limit_mib:
                 return _OVER_MEMORY
         frame = _read_frame(self.process.stdout)
         if frame is None:
@@ -295,7 +398,59 @@ def _read_frame(pipe) -> bytes | None:
 
 # -- the worker process -----------------------------------------------------------------
 
-def _serve(store_path: str, generation: int) -> None:
+_PR_SET_PDEATHSIG = 1
+_CLONE_NEWNET = 0x40000000
+_CLONE_NEWUSER = 0x10000000
+
+
+def die_with_parent(parent: int) -> bool:
+    """Ask the kernel to SIGKILL this process when the thread that started it ends; exit
+    now if ``parent`` has ended already. False where there is no ``prctl`` (not Linux)."""
+    libc = _libc()
+    if libc is None or libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+        return False
+    if os.getppid() != parent:  # it ended before the signal was asked for
+        os._exit(1)
+    return True
+
+
+def isolate_network() -> str | None:
+    """Move this process into a network namespace of its own, where only a loopback
+    interface exists and is down: nothing it does reaches a host, not even this one.
+
+    Returns ``None`` when done, else why not (tried as root, then in a user namespace
+    of its own, which unprivileged users may create where the kernel allows it).
+    """
+    libc = _libc()
+    if libc is None:
+        return "no C library with unshare(2) here"
+    for flags in (_CLONE_NEWNET, _CLONE_NEWUSER | _CLONE_NEWNET):
+        if libc.unshare(flags) == 0:
+            return None
+        failure = os.strerror(ctypes.get_errno())
+    return f"unshare(CLONE_NEWNET) failed: {failure}"
+
+
+def _libc():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def _serve(store_path: str, generation: int, parent: int) -> None:
+    if not die_with_parent(parent):
+        log.warning("query worker %d: no parent-death signal here; it may outlive a killed server",
+                    os.getpid())
+    refused = isolate_network()
+    if refused is not None:
+        log.warning("query worker %d keeps the network (%s): SERVICE is refused by the query "
+                    "check only", os.getpid(), refused)
+
+    import rdflib.plugins.sparql.parser  # noqa: F401  (the query check's parser, loaded before the first job)
+
     from kb.store import OxigraphStore
 
     # The protocol owns the real stdout; anything printed goes to stderr (the server's log).
@@ -316,9 +471,9 @@ def _serve(store_path: str, generation: int) -> None:
                 opened_at = job.generation
             try:
                 answer = _answer(store, job)
-            except RuntimeError:
-                # A table file of this snapshot went away under it (see
-                # OxigraphStore._open_read_only): a fresh snapshot, and once more.
+            except StoreUnavailable:
+                # A table file of this snapshot went away under it (the writer compacted
+                # it; see OxigraphStore._open_read_only): a fresh snapshot, and once more.
                 store.reopen()
                 answer = _answer(store, job)
             reply = ("ok", answer.body, answer.media_type)
@@ -337,4 +492,4 @@ def _answer(store, job: QueryJob) -> Answer:
 
 
 if __name__ == "__main__":
-    _serve(sys.argv[1], int(sys.argv[2]))
+    _serve(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))

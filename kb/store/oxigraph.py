@@ -16,8 +16,8 @@ from pathlib import Path
 import pyoxigraph as ox
 from rdflib import BNode, Literal, URIRef
 
-from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.sparql.checks import calls_a_service, looks_like_update, states_its_dataset
+from kb.errors import BadInput, QueryTimeout, StoreUnavailable
+from kb.sparql.checks import check_public_query, is_update, refuse_update
 from kb.sparql.results import BY_NAME, GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
 
@@ -57,8 +57,7 @@ class OxigraphStore:
             try:
                 self._store = ox.Store(str(self.path))
             except OSError as error:
-                raise RoboEarthError(f"cannot open the store in {self.path}: {error}",
-                                     code="store_unavailable") from None
+                raise StoreUnavailable(f"cannot open the store in {self.path}: {error}") from None
 
     def _open_read_only(self):
         # The writer may delete a table file (compaction) between the moment a reader
@@ -70,8 +69,7 @@ class OxigraphStore:
             except (OSError, RuntimeError) as error:
                 failure = error
                 time.sleep(0.01 * (attempt + 1))
-        raise RoboEarthError(f"cannot open the store in {self.path} for reading: {failure}",
-                             code="store_unavailable")
+        raise StoreUnavailable(f"cannot open the store in {self.path} for reading: {failure}")
 
     def reopen(self) -> None:
         """Open a read-only handle again, so that it sees every commit made until now."""
@@ -184,20 +182,19 @@ class OxigraphStore:
         Raises
         ------
         BadInput
-            An update (``update_refused``), a syntax error (``sparql_syntax``, with the
-            parser's message), an invalid graph IRI (``bad_iri``), more than ``row_limit``
-            rows or triples (``too_many_rows``), or a failing evaluation (``query_failed``).
+            What :func:`kb.sparql.checks.check_public_query` refuses (an update, SERVICE),
+            a syntax error (``sparql_syntax``, with the parser's message), an invalid graph
+            IRI (``bad_iri``), more than ``row_limit`` rows or triples (``too_many_rows``),
+            or an answer that cannot be written in the format asked for (``query_failed``).
+        StoreUnavailable
+            The store failed while evaluating (a vanished table file under a read-only
+            snapshot, an I/O error): 503, the caller did nothing wrong.
         NotAcceptable
             ``formats`` has no format for the kind of answer the query gives.
         QueryTimeout
             The answer was not written within ``time_limit`` seconds.
         """
-        if looks_like_update(text):
-            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
-                           code="update_refused")
-        if calls_a_service(text):
-            raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
-                           code="service_refused")
+        shape = check_public_query(text)
         if named_graphs is not None and default_graphs is None:
             # SPARQL 1.1 Protocol 2.1.4: a dataset given by the protocol is all there is;
             # with named graphs only, the default graph is empty.
@@ -205,11 +202,15 @@ class OxigraphStore:
         deadline = time.monotonic() + time_limit
         # Without a dataset from the protocol or the query, the default graph is the union
         # of all graphs; a query's own FROM clauses are honoured when the protocol gives none.
-        union = default_graphs is not None or not states_its_dataset(text)
+        union = default_graphs is not None or not shape.states_its_dataset
         try:
             result = self._execute(text, None, union, default_graphs, named_graphs, base_iri)
-        except OSError as error:
-            raise BadInput(f"the query failed: {error}", code="query_failed") from None
+        except BadInput as error:
+            if error.code == "sparql_syntax" and is_update(text):
+                raise refuse_update() from None
+            raise
+        except (OSError, RuntimeError) as error:
+            raise _store_fault(error) from None
         kind = GRAPH if isinstance(result, ox.QueryTriples) else SOLUTIONS
         name = formats.get(kind)
         if name is None:
@@ -236,7 +237,9 @@ class OxigraphStore:
                            code="too_many_rows") from None
         except _PastDeadline:
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
-        except (OSError, ValueError) as error:
+        except (OSError, RuntimeError) as error:
+            raise _store_fault(error) from None
+        except ValueError as error:
             raise BadInput(f"the query failed: {error}", code="query_failed") from None
         return Answer(body or b"", media_type)
 
@@ -265,6 +268,14 @@ class OxigraphStore:
             return self._store.query(text, **options)
         except SyntaxError as error:
             raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
+
+
+def _store_fault(error: Exception) -> StoreUnavailable:
+    # A public query names no other endpoint (SERVICE is refused), so what fails while it
+    # is evaluated is the store: RocksDB's "IO error: No such file" when a read-only
+    # snapshot meets a table file the writer compacted away, a corruption report. The
+    # query workers reopen their handle and retry once on this error.
+    return StoreUnavailable(f"the store failed while answering: {error}")
 
 
 _RESULTS_FORMATS = {"json": ox.QueryResultsFormat.JSON, "xml": ox.QueryResultsFormat.XML,
