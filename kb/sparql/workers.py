@@ -164,7 +164,8 @@ class QueryWorkerPool:
     def _answer_on(self, worker: _Worker, job: QueryJob) -> Answer:
         deadline = time.monotonic() + job.time_limit
         try:
-            baseline = worker.resident_mib()
+            worker.wait_until_ready(deadline)
+            baseline = worker.resident_mib()  # after its imports and store: not the query's
             worker.send(job)
             reply = worker.receive(deadline + _GRACE, self.memory_limit_mib, baseline)
         except OSError as error:  # the worker died under us (killed by the kernel?)
@@ -301,6 +302,7 @@ class _Worker:
     def __init__(self, process: subprocess.Popen) -> None:
         self.process = process
         self.pid = process.pid
+        self.ready = False  #: it said so: imports done, store open
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
@@ -313,6 +315,20 @@ class _Worker:
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0, cwd=_ROOT,
             start_new_session=True)  # a Ctrl-C meant for the server is not the workers'
         return cls(process)
+
+    def wait_until_ready(self, deadline: float) -> None:
+        """Wait for the frame a new worker sends once it can answer.
+
+        Raises
+        ------
+        QueryTimeout
+            It was not ready by ``deadline`` (the caller kills it).
+        """
+        if self.ready:
+            return
+        if self.receive(deadline) != ("ready",):
+            raise QueryTimeout("a query worker did not start within the time limit")
+        self.ready = True
 
     def send(self, job: QueryJob) -> None:
         _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
@@ -460,6 +476,7 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
 
     store = OxigraphStore(store_path, read_only=True)
     opened_at = generation
+    _write_frame(replies, pickle.dumps(("ready",), protocol=pickle.HIGHEST_PROTOCOL))
     while True:
         frame = _read_frame(jobs)
         if frame is None:
