@@ -2,13 +2,17 @@
 
 Against gunicorn with one process and threads (how README says production runs), over
 200,000 stored triples, with a 2 s time limit: the issue's example aggregate (about 40 s
-uncut here) is answered with an error within the limit + 1 s; meanwhile a short query,
-a map download and /healthz answer within 100 ms; afterwards the server's memory is back near where it
-was, and the worker that ran the query is gone.
+uncut here) is answered with an error within the limit + 1 s; meanwhile a short query
+(from another client), a map download and /healthz answer within 100 ms; afterwards the
+server's memory is back near where it was, and the worker that ran the query is gone.
+Admission: with every worker busy, queries wait in the bounded queue without losing their
+own time, a client past its share and a full queue are refused at once with Retry-After.
+Each loopback address (127.0.0.0/8) is another client.
 """
 
 from __future__ import annotations
 
+import http.client
 import json
 import threading
 import time
@@ -66,13 +70,24 @@ def server(tmp_path_factory):
         yield live
 
 
-def _get(url: str, timeout: float = 30.0) -> tuple[int, bytes, float]:
+def _get(url: str, timeout: float = 30.0, client: str = "127.0.0.1") -> tuple[int, bytes, float]:
+    """Status, body and seconds of a GET sent from the loopback address ``client``: the
+    whole of 127.0.0.0/8 reaches the server, so each address is another client."""
+    return _get_with_headers(url, timeout, client)[:3]
+
+
+def _get_with_headers(url: str, timeout: float = 30.0, client: str = "127.0.0.1"):
+    parts = urllib.parse.urlsplit(url)
+    connection = http.client.HTTPConnection(parts.hostname, parts.port, timeout=timeout,
+                                            source_address=(client, 0))
     started = time.monotonic()
     try:
-        with urllib.request.urlopen(url, timeout=timeout) as response:
-            return response.status, response.read(), time.monotonic() - started
-    except urllib.error.HTTPError as error:
-        return error.code, error.read(), time.monotonic() - started
+        connection.request("GET", parts.path + ("?" + parts.query if parts.query else ""))
+        response = connection.getresponse()
+        body = response.read()
+        return response.status, body, time.monotonic() - started, response.headers
+    finally:
+        connection.close()
 
 
 def _query_url(server, text: str) -> str:
@@ -115,8 +130,9 @@ def test_a_runaway_aggregate_is_stopped_and_the_server_stays_responsive(server):
 
     outcome = {}
 
-    def run_away():
-        outcome["status"], outcome["body"], outcome["elapsed"] = _get(_query_url(server, RUNAWAY))
+    def run_away():  # from another client than the short requests (whose share it would take)
+        outcome["status"], outcome["body"], outcome["elapsed"] = _get(_query_url(server, RUNAWAY),
+                                                                      client="127.0.0.2")
 
     runaway = threading.Thread(target=run_away)
     runaway.start()
@@ -148,18 +164,44 @@ def test_a_runaway_aggregate_is_stopped_and_the_server_stays_responsive(server):
     assert _get(_query_url(server, SHORT))[0] == 200
 
 
-def test_every_worker_busy_with_runaways_is_a_timeout_not_a_hang(server):
+def test_admission_a_bounded_queue_a_share_per_client_and_no_time_lost_waiting(server):
+    # Two workers, two places in the queue, a client's share one worker and one place.
     _warm(server)
-    results = []
-    threads = [threading.Thread(target=lambda: results.append(_get(_query_url(server, RUNAWAY))))
-               for _ in range(3)]
-    for thread in threads:
+    outcomes: dict[str, tuple] = {}
+
+    def send(name: str, text: str, client: str) -> threading.Thread:
+        def run():
+            outcomes[name] = _get_with_headers(_query_url(server, text), client=client)
+        thread = threading.Thread(target=run)
         thread.start()
-    for thread in threads:
-        thread.join(timeout=30)
-    assert sorted(status for status, _, _ in results) == [503, 503, 503]
-    assert max(elapsed for _, _, elapsed in results) <= TIME_LIMIT + 1.0
+        time.sleep(0.3)  # in this order
+        return thread
+
+    sent = [send("a: runaway", ENDLESS, "127.0.0.2"),   # takes a worker (a's share)
+            send("b: runaway", ENDLESS, "127.0.0.3"),   # takes the other worker
+            send("a: short", SHORT, "127.0.0.2")]       # waits: a holds its share
+    # Refused at once: a's one place is taken; then c takes the last place and d finds none.
+    refused_a = _get_with_headers(_query_url(server, SHORT), client="127.0.0.2")
+    sent.append(send("c: short", SHORT, "127.0.0.4"))
+    refused_d = _get_with_headers(_query_url(server, SHORT), client="127.0.0.5")
+    assert sent[0].is_alive() and sent[1].is_alive(), "the runaways ended before the refusals"
+    for status, body, _, headers in (refused_a, refused_d):
+        assert status == 503 and json.loads(body)["error"]["code"] == "query_queue_full"
+        assert int(headers["Retry-After"]) >= 1
+    # Short requests do not wait for a worker at all.
     assert _get(f"{server.url}/healthz")[0] == 200
+    assert _get(server.url + server.map_download)[0] == 200
+    for thread in sent:
+        thread.join(timeout=60)
+
+    assert outcomes["a: runaway"][0] == outcomes["b: runaway"][0] == 503
+    assert json.loads(outcomes["a: runaway"][1])["error"]["code"] == "query_timeout"
+    # The queued ones waited past their own time limit (about as long as the runaways
+    # ran) and were answered all the same: the wait is not theirs.
+    for name in ("a: short", "c: short"):
+        status, _, elapsed, _ = outcomes[name]
+        assert status == 200, (name, outcomes[name][1])
+        assert elapsed > TIME_LIMIT
 
 
 # -- the pool itself, without HTTP ------------------------------------------------------
