@@ -9,7 +9,7 @@ from rdflib.namespace import RDFS, XSD
 from kb.errors import BadInput
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
-from kb.sparql.checks import looks_like_update
+from kb.sparql.checks import is_update
 from kb.store import OxigraphStore, Rows
 
 G = "http://example.org/graphs/one"
@@ -127,17 +127,17 @@ def public(request, tmp_path):
 ])
 def test_the_read_only_entry_point_refuses_updates(public, text):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
-    assert looks_like_update(text)
+    assert is_update(text)
     with pytest.raises(BadInput) as caught:
         public.public_query(text)
     assert caught.value.code == "update_refused"
     assert labels(public.store) == ["kept"]
 
 
-def test_an_update_hidden_from_the_keyword_check_still_cannot_write(public):
+def test_an_update_no_parser_reads_as_one_still_cannot_write(public):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
     text = "SELECT * WHERE { ?s ?p ?o } ; DROP ALL"
-    assert not looks_like_update(text)
+    assert not is_update(text)
     with pytest.raises(BadInput) as caught:
         public.public_query(text)
     assert caught.value.code == "sparql_syntax"
