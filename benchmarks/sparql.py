@@ -12,6 +12,9 @@ Run from the repository root (by hand, not by CI)::
    the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
    ``--runs`` times. Prints requests/s and median latency of each, and the ratio of the
    medians.
+   Each client thread sends from its own loopback address (one client each); an answer
+   other than 200 with rows (a 503 when every worker is busy and the queue is full) is
+   counted as an error.
 3. A runaway query (``SELECT (COUNT(*) ...) { ?a ?p ?o . ?b ?p ?o }``) against our
    endpoint with a 2 s time limit: when its error answer came, the latency of a short
    query and of /healthz sent meanwhile, and the server's memory before and after.
@@ -76,7 +79,10 @@ def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float
 
     def client(index: int) -> None:
         host, port = host_port.rsplit(":", 1)
-        connection = http.client.HTTPConnection(host, int(port), timeout=30)
+        # Each client from its own loopback address, as each robot is: the service's
+        # per-client share (ROBOEARTH_QUERY_CLIENT_SHARE) would fold one address into one client.
+        connection = http.client.HTTPConnection(host, int(port), timeout=30,
+                                                source_address=(f"127.0.0.{10 + index}", 0))
         chooser = random.Random(index)
         try:
             while time.monotonic() < stop_at:

@@ -98,7 +98,10 @@ def hidden_service(draw) -> tuple[str, bool]:
     after = draw(st.sampled_from(FILLERS))
     form = draw(st.sampled_from(["SELECT * WHERE", "select * ", "ASK", "CONSTRUCT { ?s ?p ?o } WHERE",
                                  "SELECT (COUNT(*) AS ?n) WHERE", "DESCRIBE ?s WHERE"]))
-    prologue = draw(st.sampled_from(["", "# a comment\n", "BASE <http://b/>\n"]))
+    prologue = draw(st.sampled_from([
+        "", "# a comment\n", "BASE <http://b/>\n", "# SERVICE in a comment\r",
+        "PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n", "prefix : <http://x/service#> ",
+        "PREFIX e: <http://x/\\u0041#>\n"]))
     text = f"{prologue}PREFIX ep: <http://127.0.0.1:9/>\n{form} {{ {before} {pattern} {after} }}"
     return text, "\\" in service
 
@@ -136,6 +139,10 @@ def _assert_oxigraph_reads_a_service_call(text: str, *, may_fail_to_parse: bool)
     r"SELECT * WHERE { \u005Cu0053ERVICE <http://127.0.0.1:9/> { ?a ?b ?c } }",
     "SELECT * { ?s ?p ?o FILTER EXISTS { SeRvIcE SILENT <http://127.0.0.1:9/> { ?a ?b ?c } } }",
     "SELECT * { { SELECT * { SERVICE ?endpoint { ?a ?b ?c } } } }",
+    # '<1)SERVICE#c>' looks like an IRI to a scanner: FILTER's '<', then a comment.
+    "SELECT * { ?a ?b ?c FILTER(?a<1)SERVICE#c>\n<http://127.0.0.1:9/>{ ?x ?y ?z } }",
+    # After the skipped prologue, the keyword.
+    "PREFIX re: <http://www.roboearth.org/kb/mapservice#>\nSELECT * { SERVICE <http://127.0.0.1:9/> { ?a ?b ?c } }",
 ])
 def test_the_known_disguises_are_refused(text):
     with pytest.raises(BadInput) as refused:
@@ -151,6 +158,7 @@ def test_the_known_disguises_are_refused(text):
     ("ASK from named <http://g/1> { GRAPH ?g { ?s ?p ?o } }", True),
     (r"ASK \u0046ROM <http://g/1> { ?s ?p ?o }", True),
     ("SELECT * WHERE { ?s ?p ?o }", False),
+    ("PREFIX re: <http://www.roboearth.org/kb/mapservice#>\nSELECT ?m { ?m re:mapKind ?k }", False),
 ])
 def test_keywords_in_iris_strings_and_comments_are_not_syntax(text, dataset):
     assert check_public_query(text).states_its_dataset is dataset

@@ -12,12 +12,15 @@ Parsing costs milliseconds (pyparsing), which the endpoint cannot pay on every s
 query, so it is skipped when it cannot matter: SPARQL keywords are ASCII letters matched
 without case, and the only escapes that could spell one are the code point escapes
 ``\\uXXXX`` / ``\\UXXXXXXXX`` (SPARQL 1.1 section 19.2: rdflib expands them everywhere
-before parsing; Oxigraph only inside IRIs, names and strings, so for it a keyword is always
-plain letters). So a text that, with those escapes expanded everywhere (again and again,
-in case one spells another) and case folded, holds neither ``service`` nor ``from`` has
-no SERVICE and no dataset clause for either parser. Every other text is parsed. A text rdflib
-cannot parse is refused (a disagreement between the two parsers refuses, it never calls
-out), and the query workers have no network at all (:mod:`kb.sparql.workers`).
+before parsing; Oxigraph only inside IRIs, names and strings, so for it a keyword is
+always plain letters). The prologue's plain PREFIX and BASE declarations are skipped
+(their IRIs are often the service's own ``…/mapservice#``; no keyword can be in them).
+So a text whose rest, with those escapes expanded everywhere (again, in case one spells
+another; past a few rounds it is parsed) and case folded, holds neither ``service`` nor
+``from`` has no SERVICE and no dataset clause for either parser. Every other text is
+parsed. A text rdflib cannot parse is refused (a disagreement between the two parsers
+refuses, it never calls out), and the query workers have no network at all
+(:mod:`kb.sparql.workers`).
 """
 
 from __future__ import annotations
@@ -35,6 +38,17 @@ _CODE_POINT_ESCAPE = re.compile(r"\\u([0-9A-Fa-f]{4})|\\U([0-9A-Fa-f]{8})")
 #: Lower-case words whose absence (after escapes and case folding) proves there is nothing
 #: to check: the keyword SERVICE and the FROM of a dataset clause.
 _NEEDS_PARSING = ("service", "from")
+#: The query's prologue as Oxigraph tokenizes it, strictly: PREFIX and BASE declarations
+#: whose IRIs hold no escape, ASCII prefix names, comments, ASCII whitespace. Its IRIs may
+#: say "service" (the service's own vocabulary is ``…/mapservice#``) but no keyword can
+#: be in it; anything less plain ends the match, and the rest is looked at.
+_IRI = r"<[^<>\"{}|^`\\\x00-\x20]*>"
+_PROLOGUE = re.compile(
+    r"(?:[ \t\r\n]+|#[^\r\n]*"
+    r"|PREFIX[ \t\r\n]+(?:[A-Za-z](?:[A-Za-z0-9_.-]*[A-Za-z0-9_-])?)?:[ \t\r\n]*" + _IRI
+    + r"|BASE[ \t\r\n]*" + _IRI + r")*", re.IGNORECASE)
+#: Rounds of escape expansion before a text is taken as one that may name them.
+_EXPANSION_ROUNDS = 4
 #: Texts up to this many characters have their verdict kept (by text), the rest are parsed
 #: each time: a cache of long texts would hold megabytes.
 _CACHED_TEXT = 8192
@@ -67,12 +81,7 @@ def check_public_query(text: str) -> QueryShape:
         ``sparql_syntax``: it may name SERVICE or FROM and the parser cannot read it (or it
         nests too deeply to read).
     """
-    if not _may_name(_expanded(text)):
-        return _PLAIN
-    if len(text) <= _CACHED_TEXT:
-        verdict = _cached_verdict(text)
-    else:
-        verdict = _verdict(text)
+    verdict = _cached_verdict(text) if len(text) <= _CACHED_TEXT else _verdict(text)
     if isinstance(verdict, BadInput):
         raise BadInput(verdict.message, code=verdict.code)
     return verdict
@@ -99,23 +108,28 @@ def refuse_update() -> BadInput:
     return BadInput(_UPDATE_REFUSED, code="update_refused")
 
 
-def _expanded(text: str) -> str:
+def _may_name(text: str) -> bool:
+    """Whether ``text`` might hold SERVICE or FROM for some parser (see the module)."""
+    text = text[_PROLOGUE.match(text).end():]
     # Expanding may make a new escape out of an expanded backslash: repeat until nothing
-    # changes (a text can only shrink, so this ends).
-    while True:
+    # changes; a text that keeps changing past a few rounds is parsed rather than expanded
+    # on (each round costs its length: nested escapes would make that quadratic).
+    rounds = 0
+    while "\\" in text:
         expanded = _CODE_POINT_ESCAPE.sub(_code_point, text)
         if expanded == text:
-            return expanded.casefold()
+            break
+        rounds += 1
+        if rounds > _EXPANSION_ROUNDS:
+            return True
         text = expanded
+    folded = text.casefold()
+    return any(word in folded for word in _NEEDS_PARSING)
 
 
 def _code_point(match: re.Match) -> str:
     value = int(match.group(1) or match.group(2), 16)
     return chr(value) if value <= 0x10FFFF else "\ufffd"
-
-
-def _may_name(folded: str) -> bool:
-    return any(word in folded for word in _NEEDS_PARSING)
 
 
 @lru_cache(maxsize=512)
@@ -126,6 +140,8 @@ def _cached_verdict(text: str) -> QueryShape | BadInput:
 def _verdict(text: str) -> QueryShape | BadInput:
     """The shape of ``text`` as rdflib parses it, or the refusal (returned, so that the
     cache keeps refusals too)."""
+    if not _may_name(text):
+        return _PLAIN
     from pyparsing import ParseBaseException
     from rdflib.plugins.sparql import parser
 
