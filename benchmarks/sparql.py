@@ -10,11 +10,11 @@ Run from the repository root (by hand, not by CI)::
    send a short SELECT (one map's graph, a different map each time) for ``--seconds``
    to our endpoint (gunicorn, one process, 8 threads: how README runs production, with
    the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
-   ``--runs`` times. Prints requests/s and median latency of each, and the ratio of the
+   ``--runs`` times. Prints answers/s and median latency of each, and the ratio of the
    medians.
    Each client thread sends from its own loopback address (one client each); an answer
    other than 200 with rows (a 503 when every worker is busy and the queue is full) is
-   counted as an error.
+   counted as an error, not in the rate.
 3. A runaway query (``SELECT (COUNT(*) ...) { ?a ?p ?o . ?b ?p ?o }``) against our
    endpoint with a 2 s time limit: when its error answer came, the latency of a short
    query and of /healthz sent meanwhile, and the server's memory before and after.
@@ -72,7 +72,9 @@ def prepare(data: Path) -> Path:
 
 
 def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float, float, int]:
-    """(requests/s, median latency in ms, errors) for ``clients`` threads for ``seconds``."""
+    """(answers/s, median latency in ms, errors) for ``clients`` threads for ``seconds``:
+    answers are 200s with rows; errors (a 503 from a full queue ...) are not counted in
+    the rate but in the latency."""
     latencies: list[list[float]] = [[] for _ in range(clients)]
     errors = [0] * clients
     stop_at = time.monotonic() + seconds
@@ -105,7 +107,8 @@ def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float
         thread.join()
     elapsed = time.monotonic() - began
     everything = [latency for per_client in latencies for latency in per_client]
-    return len(everything) / elapsed, 1000 * statistics.median(everything), sum(errors)
+    answered = len(everything) - sum(errors)
+    return answered / elapsed, 1000 * statistics.median(everything), sum(errors)
 
 
 def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) -> None:
@@ -126,16 +129,16 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
                                              ("oxigraph", f"127.0.0.1:{oxigraph_port}", "/query")):
                         rate, median_ms, errors = load(host, path, clients, seconds)
                         figures[name].append((rate, median_ms))
-                        print(f"run {run + 1} {name:8s} {rate:8.0f} requests/s  median {median_ms:6.2f} ms"
+                        print(f"run {run + 1} {name:8s} {rate:8.0f} answers/s  median {median_ms:6.2f} ms"
                               f"  errors {errors}", flush=True)
         finally:
             peer.terminate()
             peer.wait(timeout=10)
     ours_rate = statistics.median(rate for rate, _ in figures["ours"])
     peer_rate = statistics.median(rate for rate, _ in figures["oxigraph"])
-    print(f"ours:     {ours_rate:.0f} requests/s, median latency "
+    print(f"ours:     {ours_rate:.0f} answers/s, median latency "
           f"{statistics.median(ms for _, ms in figures['ours']):.2f} ms (median of {runs} runs)")
-    print(f"oxigraph: {peer_rate:.0f} requests/s, median latency "
+    print(f"oxigraph: {peer_rate:.0f} answers/s, median latency "
           f"{statistics.median(ms for _, ms in figures['oxigraph']):.2f} ms (median of {runs} runs)")
     print(f"ratio:    {ours_rate / peer_rate:.2f} of oxigraph's throughput (goal >= 0.3)")
 

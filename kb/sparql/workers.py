@@ -73,8 +73,13 @@ _HEADER = struct.Struct("!Q")
 #: Seconds a worker gets, past the time limit, to report its own cooperative timeout
 #: before it is killed.
 _GRACE = 0.2
+#: Seconds a new worker may take to be ready (imports, store opened) before it is killed.
+_START_LIMIT = 60.0
 #: Seconds between two looks at a busy worker's memory.
 _MEMORY_CHECK_INTERVAL = 0.1
+#: Seconds a refused client is told to wait: a place is usually free again within
+#: milliseconds (short queries); under a runaway load, asking again costs one cheap refusal.
+_RETRY_AFTER = 1
 _PAGE_SIZE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 _OVER_MEMORY = object()
 
@@ -162,9 +167,10 @@ class QueryWorkerPool:
                 self._changed.notify_all()
 
     def _answer_on(self, worker: _Worker, job: QueryJob) -> Answer:
-        deadline = time.monotonic() + job.time_limit
         try:
-            worker.wait_until_ready(deadline)
+            # A new worker's start (imports, opening the store) is not the query's time.
+            worker.wait_until_ready(time.monotonic() + _START_LIMIT)
+            deadline = time.monotonic() + job.time_limit
             baseline = worker.resident_mib()  # after its imports and store: not the query's
             worker.send(job)
             reply = worker.receive(deadline + _GRACE, self.memory_limit_mib, baseline)
@@ -229,7 +235,7 @@ class QueryWorkerPool:
                        if len(self._waiting) >= self.queue_size else
                        f"this client holds its {self.places_per_client} places in the queue")
                     + "; try again later (settings ROBOEARTH_QUERY_QUEUE, ROBOEARTH_QUERY_CLIENT_SHARE)",
-                    retry_after=max(1, math.ceil(job.time_limit)))
+                    retry_after=_RETRY_AFTER)
             self._waiting.append((ticket, client))
             try:
                 while True:
@@ -321,13 +327,14 @@ class _Worker:
 
         Raises
         ------
-        QueryTimeout
-            It was not ready by ``deadline`` (the caller kills it).
+        RoboEarthError
+            It was not ready by ``deadline``, or ended (the caller kills it).
         """
         if self.ready:
             return
         if self.receive(deadline) != ("ready",):
-            raise QueryTimeout("a query worker did not start within the time limit")
+            raise RoboEarthError(f"a query worker did not start within {_START_LIMIT:g} s; see the "
+                                 "server log", code="query_worker_failed")
         self.ready = True
 
     def send(self, job: QueryJob) -> None:
