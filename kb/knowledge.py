@@ -173,7 +173,7 @@ class KnowledgeBase:
             Empty query, an update, SERVICE, a syntax error, a bad graph IRI, too many rows.
         NotAcceptable
             No format the caller accepts fits the answer.
-        Overloaded
+        ServiceBusy
             Every worker is busy and the queue (or this client's share of it) is full.
         QueryTimeout
             The time limit passed; the work has been stopped.

@@ -27,8 +27,8 @@ def register_error_handlers(app: Flask) -> None:
         response = jsonify(error.to_json())
         response.status_code = error.status
         retry_after = getattr(error, "retry_after", None)
-        if retry_after is not None:  # Overloaded: when a worker is likely to be free again
-            response.headers["Retry-After"] = str(retry_after)
+        if retry_after is not None:
+            response.headers["Retry-After"] = str(max(1, round(retry_after)))
         return response
 
     @app.errorhandler(HTTPException)

@@ -25,7 +25,7 @@ interface that is down), so even a SERVICE call that got past
 available (not Linux, no privilege for a namespace) the worker logs it when it starts.
 
 Admission: a query takes a worker if one is free, else waits in a queue of at most
-``queue_size`` places and is refused at once (:class:`kb.errors.Overloaded`, 503 with
+``queue_size`` places and is refused at once (:class:`kb.errors.ServiceBusy`, 503 with
 ``Retry-After``) when that is full. One client (the server names it by token or address,
 see :data:`QUERY_CLIENT`) holds at most ``client_share`` of the workers and of the queue's
 places; past its share its queries wait for its own to end while other clients' go
@@ -59,7 +59,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import kb.errors
-from kb.errors import Overloaded, QueryTimeout, QueryTooLarge, RoboEarthError, StoreUnavailable
+from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, ServiceBusy, StoreUnavailable
 from kb.sparql.results import Answer, Negotiated
 
 log = logging.getLogger(__name__)
@@ -145,7 +145,7 @@ class QueryWorkerPool:
 
         Raises
         ------
-        Overloaded
+        ServiceBusy
             The queue is full, or this client holds its share of its places already.
         QueryTimeout
             The worker did not answer within the time limit and has been killed.
@@ -229,13 +229,13 @@ class QueryWorkerPool:
                 return self._take(client, job.generation)
             mine = sum(1 for _, waiting in self._waiting if waiting == client)
             if len(self._waiting) >= self.queue_size or mine >= self.places_per_client:
-                raise Overloaded(
+                raise ServiceBusy(
                     f"all {self.size} query workers are busy and "
                     + (f"the queue's {self.queue_size} places are taken"
                        if len(self._waiting) >= self.queue_size else
                        f"this client holds its {self.places_per_client} places in the queue")
                     + "; try again later (settings ROBOEARTH_QUERY_QUEUE, ROBOEARTH_QUERY_CLIENT_SHARE)",
-                    retry_after=_RETRY_AFTER)
+                    code="query_queue_full", retry_after=_RETRY_AFTER)
             self._waiting.append((ticket, client))
             try:
                 while True:
