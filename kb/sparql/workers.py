@@ -16,7 +16,8 @@ taken when it is opened, so every job carries the writer's :attr:`OxigraphStore.
 and a worker reopens its handle (a few milliseconds) when that has moved: a query sees
 every write that finished before it was sent.
 
-Workers cannot outlive the server or reach the network. Each asks the kernel to kill it
+Workers cannot outlive the server or reach the network, and run at a lower CPU priority
+(``nice`` 10) than the server, so runaway queries never take the CPU from short requests. Each asks the kernel to kill it
 when the thread that started it ends (``PR_SET_PDEATHSIG``; all workers are started by one
 thread the pool owns, so that is when the pool's process ends, SIGKILL included), and
 moves into a network namespace of its own (``unshare(CLONE_NEWNET)``: only a loopback
@@ -421,6 +422,7 @@ def _read_frame(pipe) -> bytes | None:
 
 # -- the worker process -----------------------------------------------------------------
 
+_NICENESS = 10
 _PR_SET_PDEATHSIG = 1
 _CLONE_NEWNET = 0x40000000
 _CLONE_NEWUSER = 0x10000000
@@ -467,6 +469,9 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
     if not die_with_parent(parent):
         log.warning("query worker %d: no parent-death signal here; it may outlive a killed server",
                     os.getpid())
+    # Below the server in the CPU's queue: however many runaway queries compute, the
+    # server's threads (health checks, downloads, kept answers) are scheduled first.
+    os.nice(_NICENESS)
     refused = isolate_network()
     if refused is not None:
         log.warning("query worker %d keeps the network (%s): SERVICE is refused by the query "
