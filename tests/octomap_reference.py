@@ -50,12 +50,14 @@ def octomap_leaves(path: Path) -> ReferenceLeaves:
     else:
         tree = pyoctomap.OcTree(0.1)
         assert tree.readBinary(str(path)), f"octomap cannot read {path}"
-    return _tree_leaves(tree, isinstance(tree, pyoctomap.ColorOcTree))
+    return tree_leaves(tree)
 
 
-def _tree_leaves(tree, with_color: bool) -> ReferenceLeaves:
+def tree_leaves(tree) -> ReferenceLeaves:
+    """The leaves of a pyoctomap tree, from its leaf iterator."""
     resolution = tree.getResolution()
     centres, sizes, log_odds, colors = [], [], [], []
+    with_color = isinstance(tree, pyoctomap.ColorOcTree)
     gc.disable()  # millions of small lists: generational GC would rescan them over and over
     try:
         for leaf in tree.begin_leafs():
@@ -72,6 +74,26 @@ def _tree_leaves(tree, with_color: bool) -> ReferenceLeaves:
                      - voxels[:, None] / 2).astype(np.int64)
     return ReferenceLeaves(resolution, corner, voxels, np.array(log_odds, np.float32),
                            np.array(colors, np.uint8).reshape(-1, 3) if with_color else None)
+
+
+def inserted_by_octomap(scans, resolution: float, *, max_range: float = -1.0, model=None,
+                        tree=None):
+    """pyoctomap's ``insertPointCloud`` of each ``(sensor-frame points, (x, y, z, roll, pitch,
+    yaw))``, one after the other: the points moved by pyoctomap's own ``Pointcloud.transform``,
+    the sensor origin at the pose's translation. Returns the tree (pass it back to insert more)."""
+    if tree is None:
+        tree = pyoctomap.OcTree(resolution)
+        if model is not None:
+            tree.setProbHit(model.prob_hit)
+            tree.setProbMiss(model.prob_miss)
+            tree.setClampingThresMin(model.clamp_min)
+            tree.setClampingThresMax(model.clamp_max)
+    for points, pose in scans:
+        cloud = pyoctomap.Pointcloud(np.asarray(points, np.float64))
+        cloud.transform(*pose)
+        origin = np.array(pose[:3], np.float32).astype(np.float64)
+        tree.insertPointCloud(cloud.to_numpy(), origin, max_range=max_range)
+    return tree
 
 
 def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,
@@ -130,7 +152,7 @@ def reference_fusion(resolution: float, updates, start: Path | None = None) -> R
             tree.updateNodes(centres, float(value))
     tree.updateInnerOccupancy()
     _prune(tree)
-    return _tree_leaves(tree, isinstance(tree, pyoctomap.ColorOcTree))
+    return tree_leaves(tree)
 
 
 def _prune(tree) -> None:
@@ -149,3 +171,21 @@ def _prune(tree) -> None:
             found = tree.search(centre, depth)
             if found is not None:
                 tree.pruneNode(found)
+
+
+def sorted_leaves(octomap):
+    """Our tree's leaves (corner, edge, log-odds) in the order of :meth:`ReferenceLeaves.sorted`."""
+    order = np.lexsort((octomap.origin[:, 2], octomap.origin[:, 1], octomap.origin[:, 0]))
+    return (octomap.origin[order].astype(np.int64), octomap.size[order].astype(np.int64),
+            octomap.log_odds[order])
+
+
+def assert_same_leaves(ours, reference: ReferenceLeaves) -> None:
+    """Our tree has octomap's leaves: the same cubes, the log-odds bit for bit."""
+    reference = reference.sorted()
+    corner, size, log_odds = sorted_leaves(ours)
+    assert corner.shape == reference.corner.shape
+    np.testing.assert_array_equal(corner, reference.corner)
+    np.testing.assert_array_equal(size, reference.size)
+    np.testing.assert_array_equal(log_odds, reference.log_odds)  # float32, bit for bit
+

@@ -23,9 +23,8 @@ from kb.mapping.octomap import OctoMap, octomap_from_voxels, read_octomap, write
 from kb.service.demo import DEMO_URDF, hospital_room_voxels
 from tests.conftest import REPOSITORY, shared_file
 from tests.live_server import LAUNCHER
-from tests.octomap_reference import reference_fusion
+from tests.octomap_reference import assert_same_leaves, reference_fusion
 from tests.service_client import ServiceServer, cli, multipart
-from tests.test_fusion import assert_same_leaves
 
 FAST = {"ROBOEARTH_WEBHOOK_ALLOW_PRIVATE": "1", "ROBOEARTH_WEBHOOK_RETRY_BASE": "0.2",
         "ROBOEARTH_EVENT_POLL_INTERVAL": "0.05", "ROBOEARTH_SSE_MAX_CLIENTS": "3",

@@ -10,19 +10,11 @@ from kb.errors import BadInput
 from kb.mapping.fusion import fuse_log_odds, fuse_octomaps
 from kb.mapping.octomap import OctoMap, read_octomap, write_ot
 from tests.conftest import shared_file
-from tests.octomap_reference import reference_fusion
+from tests.octomap_reference import assert_same_leaves, reference_fusion
 
 
 def _empty(resolution: float) -> OctoMap:
     return OctoMap(resolution, "OcTree", np.zeros((0, 3)), np.zeros(0), np.zeros(0))
-
-
-def assert_same_leaves(ours: OctoMap, reference) -> None:
-    order = np.lexsort((ours.origin[:, 2], ours.origin[:, 1], ours.origin[:, 0]))
-    assert ours.leaf_count == len(reference.size)
-    np.testing.assert_array_equal(ours.origin[order], reference.corner)
-    np.testing.assert_array_equal(ours.size[order], reference.size)
-    np.testing.assert_array_equal(ours.log_odds[order], reference.log_odds)  # bit for bit
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from kb.errors import BadInput, Conflict
 from kb.knowledge import KnowledgeBase
 from kb.mapping.fusion import fuse_octomaps
 from kb.mapping.grid import map_changes, read_map_server
-from kb.mapping.octomap import OctoMap, octomap_from_voxels, read_octomap, write_bt, write_ot
+from kb.mapping.octomap import octomap_from_voxels, read_octomap, write_bt, write_ot
 from kb.service.demo import DEMO_URDF, hospital_room_voxels
 from kb.service.environments import (add_octomap_revision, environment_record, list_revisions,
                                      merge_octomap_update, register_environment)

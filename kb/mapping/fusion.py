@@ -1,4 +1,6 @@
-"""Fusing log-odds updates into an OctoMap, exactly as octomap does.
+"""Log-odds updates applied to an OctoMap exactly as octomap applies them: the one place
+both OctoMap updates (:func:`fuse_log_odds`, :func:`fuse_octomaps`) and scan insertion
+(:func:`set_voxels`, behind :func:`kb.mapping.scans.apply_log_odds_updates`) change a tree.
 
 octomap's ``OccupancyOcTreeBase::updateNode(key, log_odds_update)`` changes one finest
 voxel: it leaves a voxel alone that already sits at the clamping bound the update pushes
@@ -6,17 +8,24 @@ towards (the early abort: ``update >= 0`` and ``l >= clamping_thres_max``, or
 ``update <= 0`` and ``l <= clamping_thres_min``), else adds the update in float32 and
 clamps (``updateNodeLogOdds``); a voxel the tree does not know starts at log-odds 0 (a new
 ``OcTreeNode``). A pruned leaf is expanded into eight copies first, so a leaf stands for
-each of its voxels. ``updateInnerOccupancy`` then sets every inner node to its children's
-maximum and ``prune`` merges, bottom up, eight leaf children whose log-odds are equal
-(``isNodeCollapsible`` compares with ``==``; the parent takes child 0's value).
+each of its voxels. On the way back up (``lazy_eval=false``) every node on the voxel's
+path is pruned when its eight children are leaves of one value (``pruneNode``;
+``isNodeCollapsible`` compares with ``==``; the parent takes child 0's value).
 
-The result therefore depends on the voxels' values only, never on the order of the
-updates or on when octomap pruned on the way: this module computes it without visiting
-voxels. Both trees are aligned cubes along the Morton curve (octomap's child order, x
-lowest), one compiled walk descends into a region only while one tree has leaves finer
-than the region, and one compiled pass over the resulting leaves, in Morton order, prunes
-them with a stack. :func:`fuse_log_odds` is the one entry point; :func:`fuse_octomaps`
-fuses every leaf of an update tree.
+Two prunings follow from that, and :func:`_apply` (the one core) does either:
+
+- *paths* (scan insertion, ``insertPointCloud``): only the nodes on the paths to the
+  updated voxels are pruned; nodes elsewhere keep their shape.
+- *whole tree* (an OctoMap update: updateNode on every voxel, then
+  ``updateInnerOccupancy()`` and ``prune()``): every node below the root whose eight
+  children are equal leaves is merged too, and the root on an updated path.
+
+The result depends on the voxels' values only, never on the order of the updates or on
+when octomap pruned on the way: this module computes it without visiting voxels. Both
+trees are aligned cubes along the Morton curve (octomap's child order, x lowest), one
+compiled walk descends into a region only while one tree has leaves finer than the
+region, and one compiled pass over the resulting leaves, in Morton order, prunes them
+with a stack.
 """
 
 from __future__ import annotations
@@ -119,11 +128,56 @@ def fuse_log_odds(tree: OctoMap, origin: np.ndarray, size: np.ndarray | None,
     low, high = np.float32(clamping_min), np.float32(clamping_max)
     if not low < 0 < high:
         raise BadInput(f"clamping bounds must satisfy min < 0 < max, got {low} and {high}")
-    stored = _intervals(tree.origin, tree.size, tree.log_odds, "the map")
     updates = _intervals(origin, size, values, "the update")
-    out_lo, out_level, out_values, count, changed = _overlay(*stored, *updates, low, high)
+    return _apply(tree, *updates, low, high, assign=False, whole_tree=True)
+
+
+def set_voxels(tree: OctoMap, codes: np.ndarray, values: np.ndarray) -> Fused:
+    """Give finest voxels new log-odds and prune along their paths, as a run of
+    ``updateNode(key, delta, lazy_eval=false)`` calls leaves the tree whose outcome per
+    voxel (``values``, through updateNode's rule already) is known.
+
+    Parameters
+    ----------
+    tree : OctoMap
+        The tree before; its leaves must not overlap.
+    codes : ndarray of int64
+        Morton codes (:func:`kb.mapping.scans.morton_codes` of octomap keys) of the
+        updated voxels, sorted and distinct.
+    values : ndarray of float32
+        Each voxel's log-odds after.
+
+    Returns
+    -------
+    Fused
+        The new tree and how many voxels changed value (a voxel the tree did not know counts).
+    """
+    codes = np.ascontiguousarray(codes, dtype=np.int64)
+    return _apply(tree, codes, codes + 1, np.zeros(codes.shape[0], np.int64),
+                  np.ascontiguousarray(values, dtype=np.float32), np.float32(CLAMPING_MIN),
+                  np.float32(CLAMPING_MAX), assign=True, whole_tree=False)
+
+
+def prune_tree(octomap: OctoMap) -> OctoMap:
+    """octomap's ``prune()``: below the root, bottom-up, every node whose eight children
+    are leaves of one log-odds becomes one leaf (child 0's value)."""
+    none = np.zeros(0, np.int64)
+    return _apply(octomap, none, none, none, np.zeros(0, np.float32), np.float32(CLAMPING_MIN),
+                  np.float32(CLAMPING_MAX), assign=False, whole_tree=True).octomap
+
+
+def _apply(tree: OctoMap, u_lo: np.ndarray, u_hi: np.ndarray, u_level: np.ndarray,
+           u_val: np.ndarray, low: np.float32, high: np.float32, *, assign: bool,
+           whole_tree: bool) -> Fused:
+    """The core: updates (Morton intervals sorted and disjoint, their levels and values)
+    into ``tree``, each voxel's value added as updateNode adds it (``assign`` false) or
+    set (``assign`` true), then pruned along the updates' paths or, with ``whole_tree``,
+    everywhere below the root as well."""
+    stored = _intervals(tree.origin, tree.size, tree.log_odds, "the map")
+    out_lo, out_level, out_values, count, changed = _overlay(*stored, u_lo, u_hi, u_level, u_val,
+                                                             low, high, assign)
     out_lo, out_level, out_values = out_lo[:count], out_level[:count], out_values[:count]
-    kept = _prune(out_lo, out_level, out_values)
+    kept = _prune(out_lo, out_level, out_values, u_lo, u_hi, whole_tree)
     leaf_origin, leaf_size = _leaf_cubes(out_lo[:kept], out_level[:kept])
     leaves = OctoMap(tree.resolution, "OcTree", leaf_origin, leaf_size, out_values[:kept])
     return Fused(leaves, int(changed))
@@ -202,7 +256,7 @@ def _check_disjoint(lo, hi):
 
 
 @kernel
-def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
+def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high, assign):
     """The fused leaves, in Morton order: ``(lo, level, log_odds, count, changed voxels)``,
     the first ``count`` entries of the arrays being the leaves.
 
@@ -212,6 +266,7 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
     (a stack of sub-regions, each one's leaves found by binary search within its
     parent's) until one leaf of each tree covers a sub-region, which gets the fused
     log-odds, or only one tree reaches it. The cost follows the updates, not the map.
+    With ``assign``, an update's value is the voxel's new log-odds as it is.
     """
     n_s, n_u = s_lo.shape[0], u_lo.shape[0]
     capacity = n_s + 8 * n_u + 8
@@ -266,7 +321,8 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
                 out_val = grown_val
             for m in range(j, k):
                 value = np.float32(0.0) + u_val[m]  # a new node's log-odds is 0
-                value = low if value < low else (high if value > high else value)
+                if not assign:
+                    value = low if value < low else (high if value > high else value)
                 out_lo[emitted] = u_lo[m]
                 out_level[emitted] = u_level[m]
                 out_val[emitted] = value
@@ -321,9 +377,10 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
                     else:
                         cube_lo, cube_level = u_lo[i], u_level[i]
                         value = np.float32(0.0) + u_val[i]  # a new node's log-odds is 0
-                        # updateNodeLogOdds's clamping (written twice: numba cannot call
-                        # a kernel's wrapper)
-                        value = low if value < low else (high if value > high else value)
+                        if not assign:
+                            # updateNodeLogOdds's clamping (written twice: numba cannot
+                            # call a kernel's wrapper)
+                            value = low if value < low else (high if value > high else value)
                     if cube_level > lvl:
                         cube_lo, cube_level = a, lvl
                     if not only_map:
@@ -340,7 +397,9 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high):
                 # pushes towards (its early abort), else a float32 add and clamping
                 # (updateNodeLogOdds).
                 update, stored = u_val[u0], s_val[s0]
-                if (update >= 0 and stored >= high) or (update <= 0 and stored <= low):
+                if assign:
+                    value = update
+                elif (update >= 0 and stored >= high) or (update <= 0 and stored <= low):
                     value = stored
                 else:
                     value = stored + update
@@ -397,11 +456,14 @@ def _leaf_cubes(lo, level):
 
 
 @kernel
-def _prune(lo, level, value):
-    """octomap's ``prune`` over leaves in Morton order, in place: whenever the last eight
+def _prune(lo, level, value, u_lo, u_hi, whole_tree):
+    """octomap's pruning over leaves in Morton order, in place: whenever the last eight
     kept leaves are the eight children of one node with equal log-odds, they become that
-    node (which takes child 0's value). Returns how many leaves are kept."""
+    node (which takes child 0's value), if that node may be pruned: it lies on the path
+    to an update (a Morton interval of ``u_lo``/``u_hi``, sorted), or ``whole_tree`` is
+    set and it is not the root. Returns how many leaves are kept."""
     top = 0
+    n_u = u_lo.shape[0]
     for i in range(lo.shape[0]):
         lo[top] = lo[i]
         level[top] = level[i]
@@ -421,6 +483,11 @@ def _prune(lo, level, value):
                     break
             if not siblings:
                 break
+            if not (whole_tree and lvl + 1 < TREE_DEPTH):
+                # The parent [lo, lo + 8 step): on an update's path if an update overlaps it.
+                k = np.searchsorted(u_hi, lo[first], side="right")
+                if not (k < n_u and u_lo[k] < lo[first] + 8 * step):
+                    break
             level[first] = lvl + 1
             top = first + 1
     return top

@@ -643,19 +643,8 @@ def write_bt(octomap: OctoMap) -> bytes:
         raise BadInput(f"origin, size and log_odds disagree on the number of leaves: "
                        f"{origin.shape[0]}, {size.shape[0]}, {occupied.shape[0]}")
     depth = _leaf_depth(origin, size)
-    key = origin + KEY_OFFSET
-    morton = _morton(key)
-
-    # Inner nodes at each depth: the distinct ancestors of the leaves below it.
-    inner = []  # per depth k: sorted unique prefixes (morton >> 3 * (16 - k))
-    for k in range(TREE_DEPTH):
-        prefixes = np.unique(morton[depth > k] >> (3 * (TREE_DEPTH - k)))
-        leaves_here = morton[depth == k] >> (3 * (TREE_DEPTH - k))
-        if leaves_here.size and np.isin(leaves_here, prefixes).any():
-            raise BadInput("leaves overlap: a leaf contains another leaf")
-        inner.append(prefixes)
-    if np.unique(np.stack([morton, depth]), axis=1).shape[1] != morton.size:
-        raise BadInput("leaves overlap: the same leaf appears twice")
+    morton = _morton(origin + KEY_OFFSET)
+    inner = _inner_nodes(morton, depth)
 
     codes = [np.zeros(prefixes.size, np.int64) for prefixes in inner]
     for k in range(TREE_DEPTH):
@@ -679,9 +668,24 @@ def write_bt(octomap: OctoMap) -> bytes:
     records[:, 1] = stream >> 8
     nodes = stream.size + morton.size
     header = (f"{BT_HEADER.decode()}\n"
-              "# (feel free to add / change comments, but leave the first line as it is!)\n"
+              "# (feel free to add / change comments, but leave the first line as it is!)\n#\n"
               f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
     return header + (records.tobytes() if nodes else b"")
+
+
+def _inner_nodes(morton: np.ndarray, depth: np.ndarray) -> list[np.ndarray]:
+    """Per depth k < 16, the sorted prefix codes (``morton >> 3 * (16 - k)``) of the
+    inner nodes above the leaves; checks that no leaf contains another or repeats."""
+    inner = []
+    for k in range(TREE_DEPTH):
+        prefixes = np.unique(morton[depth > k] >> (3 * (TREE_DEPTH - k)))
+        leaves_here = morton[depth == k] >> (3 * (TREE_DEPTH - k))
+        if leaves_here.size and np.isin(leaves_here, prefixes).any():
+            raise BadInput("leaves overlap: a leaf contains another leaf")
+        inner.append(prefixes)
+    if np.unique(np.stack([morton, depth]), axis=1).shape[1] != morton.size:
+        raise BadInput("leaves overlap: the same leaf appears twice")
+    return inner
 
 
 def write_ot(octomap: OctoMap) -> bytes:
@@ -784,6 +788,16 @@ def _ot_nodes(code, level, log_odds, values, masks):
         if top > 0 and open_max[top] > open_max[top - 1]:
             open_max[top - 1] = open_max[top]
     return nodes
+
+
+def max_likelihood(octomap: OctoMap, clamp_min: float = float(FREE_LOG_ODDS),
+                   clamp_max: float = float(OCCUPIED_LOG_ODDS)) -> OctoMap:
+    """octomap's ``toMaxLikelihood``: occupied leaves (log-odds >= 0) get ``clamp_max``,
+    the others ``clamp_min`` (log-odds, float32)."""
+    log_odds = np.where(octomap.log_odds >= np.float32(0.0), np.float32(clamp_max),
+                        np.float32(clamp_min)).astype(np.float32)
+    return OctoMap(octomap.resolution, octomap.tree_type, octomap.origin, octomap.size,
+                   log_odds, octomap.color)
 
 
 def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ and the environment graph and its revision's graph are committed in one transact
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
@@ -85,8 +85,9 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     Raises
     ------
     BadInput
-        A bad uid, floor height, OctoMap or description (the message says which and why),
-        or neither an OctoMap nor a description.
+        A bad uid, floor height, OctoMap or description (the message says which and why).
+        An environment may have neither yet: its OctoMap can come later, from an upload or
+        from scans.
     PayloadTooLarge
         A file over the upload limit.
     Conflict
@@ -94,9 +95,6 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     """
     check_uid(uid, "environment uid")
     height = check_floor_height(floor_height)
-    if octomap is None and description is None:
-        raise BadInput("an environment needs an OctoMap file, a description, or both",
-                       code="missing_file")
     decoded = _decode_octomap(knowledge_base, octomap) if octomap is not None else None
     described = None
     if description is not None:
@@ -127,18 +125,22 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
 
 
 def add_octomap_revision(knowledge_base: KnowledgeBase, uid: str, octomap: bytes,
-                         octomap_name: str | None = None, *, author: str | None = None) -> dict:
+                         octomap_name: str | None = None, *, author: str | None = None,
+                         change: str = "upload",
+                         provenance: Callable[[URIRef], list[Triple]] | None = None) -> dict:
     """Upload a whole new OctoMap for environment ``uid`` and make it the current revision.
 
     Returns :func:`environment_record` of the environment. The revision records the one
     it replaces (``prov:wasRevisionOf``) and ``author`` (the token's name); the maps of
     the replaced revision are queued for remaking (:mod:`kb.service.remaking`) and an
-    ``octomap.revised`` event is stored, all in the revision's transaction.
+    ``octomap.revised`` event is stored, all in the revision's transaction. ``change``
+    names how the revision was made; ``provenance``, given the new revision's IRI,
+    returns triples that say more (scans inserted, say), stored in its graph.
     """
     environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
     decoded = _decode_octomap(knowledge_base, octomap)
     _commit_revision(knowledge_base, uid, octomap, octomap_name, decoded, author=author,
-                     change="upload", changed_voxels=None, based_on=None)
+                     change=change, changed_voxels=None, based_on=None, provenance=provenance)
     return environment_record(knowledge_base, uid)
 
 
@@ -165,42 +167,85 @@ def merge_octomap_update(knowledge_base: KnowledgeBase, uid: str, update: bytes,
         No such environment.
     """
     from kb.mapping.fusion import fuse_octomaps
+
+    environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
+    decoded = _decode_octomap(knowledge_base, update)
+
+    def fuse(current: OctoMap | None) -> tuple[OctoMap, int]:
+        if current is None:
+            raise Conflict(f"environment {uid!r} has no OctoMap to merge an update into; upload one "
+                           f"with POST /api/environments/{uid}/octomaps", code="no_octomap")
+        fused = fuse_octomaps(current, decoded)
+        return fused.octomap, fused.changed_voxels
+
+    revision = merge_into_current(knowledge_base, uid, fuse, "merged.ot", author=author, change="update")
+    return revision_record(knowledge_base, uid, revision)
+
+
+def merge_into_current(knowledge_base: KnowledgeBase, uid: str,
+                       fuse: Callable[[OctoMap | None], tuple[OctoMap, int]], name: str, *,
+                       author: str | None, change: str,
+                       provenance: Callable[[URIRef, str | None], list[Triple]] | None = None) -> str:
+    """Make environment ``uid``'s next revision from its current one: ``fuse`` gets the
+    current tree (``None`` when there is none) and returns the new tree and how many
+    voxels changed; the tree is written as ``.ot`` (log-odds kept) and committed
+    (:func:`_commit_revision`) unless another revision became current meanwhile, when
+    the fusion is redone on that one. ``provenance`` gets the new revision's IRI and the
+    one it was fused into. Returns the new revision's IRI.
+
+    Raises
+    ------
+    Conflict
+        Other revisions kept arriving while this one was fused (``busy_environment``).
+    PayloadTooLarge
+        The new tree's file is over the upload limit.
+    """
     from kb.service.requests import map_service
 
     facts = environment_facts(knowledge_base, uid)
-    decoded = _decode_octomap(knowledge_base, update)
     for _ in range(_MERGE_ATTEMPTS):
-        if facts["octomap"] is None:
-            raise Conflict(f"environment {uid!r} has no OctoMap to merge an update into; upload one "
-                           f"with POST /api/environments/{uid}/octomaps", code="no_octomap")
-        current = read_map(knowledge_base, knowledge_base.uid_of(facts["octomap"], "maps"))
-        fused = fuse_octomaps(map_service(knowledge_base).decoded_octomap(current), decoded)
-        data = write_ot(fused.octomap)
-        revision = _commit_revision(knowledge_base, uid, data, "merged.ot", fused.octomap,
-                                    author=author, change="update",
-                                    changed_voxels=fused.changed_voxels, based_on=facts["octomap"])
+        based_on = facts["octomap"]
+        current = read_map(knowledge_base, knowledge_base.uid_of(based_on, "maps")) if based_on else None
+        tree, changed_voxels = fuse(map_service(knowledge_base).octomap(current) if current else None)
+        data = write_ot(tree)
+        if len(data) > knowledge_base.settings.max_upload_bytes:
+            raise PayloadTooLarge(f"the merged OctoMap is {len(data)} bytes, more than the "
+                                  f"{knowledge_base.settings.max_upload_bytes} of any OctoMap "
+                                  "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
+        revision = _commit_revision(
+            knowledge_base, uid, data, name, tree, author=author, change=change,
+            changed_voxels=changed_voxels, based_on=based_on or _NO_REVISION,
+            provenance=(lambda iri: provenance(iri, based_on)) if provenance else None)
         if revision is not None:
-            return revision_record(knowledge_base, uid, revision)
+            return revision
         facts = environment_facts(knowledge_base, uid)  # another revision won: fuse into it
-    raise Conflict(f"environment {uid!r} got {_MERGE_ATTEMPTS} other revisions while this update "
-                   "was merged; send it again", code="busy_environment")
+    raise Conflict(f"environment {uid!r} got {_MERGE_ATTEMPTS} other revisions while this one "
+                   "was made; send it again", code="busy_environment")
+
+
+#: ``based_on`` of a revision made when the environment had none.
+_NO_REVISION = ""
 
 
 def _commit_revision(knowledge_base: KnowledgeBase, uid: str, data: bytes, name: str | None,
                      decoded: OctoMap, *, author: str | None, change: str,
-                     changed_voxels: int | None, based_on: str | None) -> str | None:
+                     changed_voxels: int | None, based_on: str | None,
+                     provenance: Callable[[URIRef], list[Triple]] | None = None) -> str | None:
     """Store ``data`` as environment ``uid``'s new current revision, in one transaction
     with its remaking jobs and its event; ``None`` (nothing stored) when ``based_on`` is
-    given and is no longer the current revision. Returns the revision's IRI."""
+    given and is no longer the current revision. Returns the revision's IRI.
+    ``provenance`` (see :func:`add_octomap_revision`) adds triples to its graph."""
     from kb.service.background import background_work
     from kb.service.events import event_graphs
     from kb.service.remaking import remake_job_graphs
 
     environment = URIRef(knowledge_base.iri("environments", uid))
     revision, revision_triples = _octomap_revision(knowledge_base, environment, data, name, decoded)
+    if provenance is not None:
+        revision_triples += provenance(revision)
     with knowledge_base.writing:  # read, edit and write the environment graph as one step
         previous = environment_facts(knowledge_base, uid)["octomap"]
-        if based_on is not None and previous != based_on:
+        if based_on is not None and (previous or _NO_REVISION) != based_on:
             return None
         if previous == str(revision):
             return previous  # the same bytes as the current revision: nothing changes

@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
 
-from kb.errors import ServiceUnavailable
+from kb.errors import ServiceBusy
 from kb.knowledge import KnowledgeBase
 from kb.literals import now_literal
 from kb.store import Triple
@@ -137,14 +137,14 @@ def event_stream(knowledge_base: KnowledgeBase, after: str | None, environment: 
 
     Raises
     ------
-    ServiceUnavailable
+    ServiceBusy
         Every stream slot is taken (when the first chunk is asked for).
     """
     slots = knowledge_base.component(StreamSlots)
     if not slots.acquire():
-        raise ServiceUnavailable(f"{knowledge_base.settings.sse_max_clients} event streams are open, "
-                                 "the most this server holds (setting ROBOEARTH_SSE_MAX_CLIENTS); "
-                                 "retry later", code="too_many_streams")
+        raise ServiceBusy(f"{knowledge_base.settings.sse_max_clients} event streams are open, "
+                          "the most this server holds (setting ROBOEARTH_SSE_MAX_CLIENTS); "
+                          "retry later", code="too_many_streams", retry_after=2.0)
     stream = _stream(knowledge_base, slots, after, environment)
     return _Started(stream, next(stream))
 
