@@ -110,6 +110,21 @@ class QueryTooLarge(RoboEarthError):
     code = "query_memory_limit"
 
 
+class ServiceBusy(RoboEarthError):
+    """Every process the work needs is busy; the caller may try again later (503).
+
+    ``retry_after`` is the number of seconds a client should wait (the ``Retry-After`` header).
+    """
+
+    status = 503
+    code = "busy"
+
+    def __init__(self, message: str, *, code: str | None = None, details: object = None,
+                 retry_after: float = 1.0) -> None:
+        super().__init__(message, code=code, details=details)
+        self.retry_after = retry_after
+
+
 class CorruptData(RoboEarthError):
     """Stored bytes no longer match their hash: the data directory is damaged (500)."""
 

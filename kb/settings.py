@@ -89,6 +89,30 @@ SETTINGS: tuple[Setting, ...] = (
             "0.1 s); 0 for no limit.", _non_negative_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
+    Setting("description_max_xml_depth", 64,
+            "Deepest element nesting an uploaded XML description (URDF, RDF/XML) may have, checked "
+            "by a streaming pass before any parser builds a tree (real ones: at most 9).", _positive_int),
+    Setting("description_max_triples", 100_000,
+            "Most triples an uploaded description (robot or environment) may hold "
+            "(KnowRob's PR2.owl: 4,415).", _positive_int),
+    Setting("description_max_links", 1000,
+            "Most links a robot description may have (the PR2: 95).", _positive_int),
+    Setting("description_max_joints", 1000,
+            "Most joints a robot description may have (the PR2: 94).", _positive_int),
+    Setting("description_max_chain_depth", 64,
+            "Most joints on one kinematic chain from the root link (the PR2: 15).", _positive_int),
+    Setting("description_max_chain_closure", 50_000,
+            "Most triples the transitive closure of the kinematic chain properties may hold, counted "
+            "before reasoning (grows with links x chain depth; the PR2: 6,070).", _positive_int),
+    Setting("description_time_limit", 10.0,
+            "Seconds reading and reasoning over one uploaded description may take, in a child "
+            "process killed past it.", _positive_float),
+    Setting("description_memory_limit", 512,
+            "MiB of its own memory the child process reading an uploaded description may use "
+            "before it is killed (checked every 0.05 s); 0 for no limit.", _non_negative_int),
+    Setting("description_workers", 2,
+            "Uploaded descriptions read and reasoned over at the same time, each in a child "
+            "process; further uploads wait up to the time limit, then get 503.", _positive_int),
     Setting("occupancy_threshold", 0.5,
             "Occupancy probability at or above which an OctoMap leaf is occupied "
             "(octomap's isNodeOccupied uses 0.5).", _probability),

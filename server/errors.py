@@ -26,6 +26,9 @@ def register_error_handlers(app: Flask) -> None:
     def knowledge_base_error(error: RoboEarthError):
         response = jsonify(error.to_json())
         response.status_code = error.status
+        retry_after = getattr(error, "retry_after", None)
+        if retry_after is not None:
+            response.headers["Retry-After"] = str(max(1, round(retry_after)))
         return response
 
     @app.errorhandler(HTTPException)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from kb.errors import BadInput, PayloadTooLarge
 from kb.robot import kinematics
+from kb.robot.limits import DescriptionLimits
 from kb.robot.model import RobotModel
 from kb.robot.srdl import model_from_srdl, parse_srdl
 from kb.robot.urdf import read_urdf
@@ -114,7 +115,8 @@ def document_base_iri(filename: str | None, default_stem: str) -> str:
 def read_robot_description(data: bytes, filename: str | None = None, *, base_iri: str | None = None,
                            source: Path | None = None,
                            package_paths: Mapping[str, Path] | None = None,
-                           max_bytes: int | None = None) -> RobotModel:
+                           max_bytes: int | None = None,
+                           limits: DescriptionLimits | None = None) -> RobotModel:
     """Read a URDF or an SRDL (RDF/XML or Turtle) into a validated robot model with its SRDL.
 
     Parameters
@@ -131,21 +133,25 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
         (command line only; an upload never touches the file system).
     max_bytes:
         Largest accepted description (default: the ``max_upload_bytes`` setting's default).
+    limits:
+        What else it may cost (:mod:`kb.robot.limits`; the settings' defaults if ``None``).
 
     Raises
     ------
     PayloadTooLarge
-        ``data`` is larger than ``max_bytes``.
+        ``data`` is larger than ``max_bytes``, or passes one of ``limits``.
     BadInput
         It cannot be read, declares unsafe XML entities, or is not one valid robot.
     """
     data = checked_description(data, max_bytes)
+    limits = limits or DescriptionLimits.from_settings()
     kind = description_format(data)
     if kind == "urdf":
-        return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri)
+        return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri,
+                         limits=limits)
     triples, warnings = parse_srdl(data, kind, base_iri=base_iri or document_base_iri(filename, "robot"),
-                                   max_bytes=len(data))
-    return model_from_srdl(triples, warnings=warnings)
+                                   max_bytes=len(data), limits=limits)
+    return model_from_srdl(triples, warnings=warnings, limits=limits)
 
 
 def robot_info(model: RobotModel, *, laser: str | None = None,

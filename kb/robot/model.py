@@ -22,6 +22,9 @@ from kb.errors import BadInput
 JOINT_TYPES = ("fixed", "revolute", "continuous", "prismatic", "floating", "planar")
 #: Joint types whose position is one number a request may set.
 MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
+#: The largest magnitude of any number of a description (a length in metres, an angle in
+#: radians, a scale): 1 km. A robot is a few metres; 1e308 m would put its laser nowhere a map is.
+MAX_MAGNITUDE = 1000.0
 
 
 @dataclass

@@ -18,6 +18,7 @@ from importlib import resources
 from rdflib import BNode, Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS
 
+from kb.robot.limits import DescriptionLimits, check_chain_cost
 from kb.store import Triple, parse_rdf
 
 REASONERS = ("reasonable", "owlrl")
@@ -31,7 +32,8 @@ def srdl_axioms() -> tuple[Triple, ...]:
     return tuple(parse_rdf(text, "turtle"))
 
 
-def closure(triples: Iterable[Triple], *, reasoner: str = "reasonable") -> list[Triple]:
+def closure(triples: Iterable[Triple], *, reasoner: str = "reasonable",
+            limits: DescriptionLimits | None = None) -> list[Triple]:
     """The new facts OWL 2 RL derives about the description's individuals with the SRDL axioms.
 
     Parameters
@@ -40,12 +42,21 @@ def closure(triples: Iterable[Triple], *, reasoner: str = "reasonable") -> list[
         The robot's SRDL (IRIs normalised).
     reasoner:
         ``reasonable`` (fast, the default) or ``owlrl`` (the reference).
+    limits:
+        The kinematic chain's bounds (:func:`kb.robot.limits.check_chain_cost`), checked
+        before the reasoner starts; the settings' defaults if ``None``.
 
     Returns
     -------
     The inferred triples that are not already asserted, filtered by :func:`useful_inferences`.
+
+    Raises
+    ------
+    PayloadTooLarge
+        The chain is deeper, or its closure larger, than ``limits`` allow.
     """
     asserted = list(triples)
+    check_chain_cost(asserted, limits or DescriptionLimits.from_settings())
     # The axioms say nothing about values (no datatype property has a domain, range or
     # restriction), so literal-valued triples can derive nothing useful: leaving them out
     # halves the reasoner's work and is where owlrl's literal faults come from.

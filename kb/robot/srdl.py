@@ -31,7 +31,8 @@ from rdflib import Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, SKOS
 
 from kb.errors import BadInput
-from kb.robot.model import Joint, Link, RobotModel, Shape, shape_box
+from kb.robot.limits import DescriptionLimits, check_counts, check_triple_count, check_xml_depth
+from kb.robot.model import MAX_MAGNITUDE, Joint, Link, RobotModel, Shape, shape_box
 from kb.store import parse_rdf
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
@@ -167,12 +168,28 @@ def normalise_iris(text: bytes) -> bytes:
     return text.replace(OLD_KB.encode(), NEW_KB.encode())
 
 
-def parse_srdl(data: bytes, format: str, *, base_iri: str, max_bytes: int) -> tuple[list, list[str]]:
-    """Safe, normalised triples of an SRDL document (``format`` ``xml`` or ``turtle``), and warnings."""
+def parse_srdl(data: bytes, format: str, *, base_iri: str, max_bytes: int,
+               limits: DescriptionLimits | None = None) -> tuple[list, list[str]]:
+    """Safe, normalised triples of an SRDL document (``format`` ``xml`` or ``turtle``), and warnings.
+
+    RDF/XML is checked for its nesting depth (:func:`kb.robot.limits.check_xml_depth`) once
+    its DTD is gone and before it is parsed; either format is parsed up to the triple limit.
+
+    Raises
+    ------
+    BadInput
+        Unsafe entities, not well-formed, does not parse.
+    PayloadTooLarge
+        Nested too deep, or more triples than ``limits`` allow.
+    """
+    limits = limits or DescriptionLimits.from_settings()
     warnings: list[str] = []
     if format == "xml":
         data, warnings = make_rdfxml_safe(data, max_bytes=max_bytes)
-    return parse_rdf(normalise_iris(data), format, base_iri), warnings
+        check_xml_depth(data, limits)
+    triples = parse_rdf(normalise_iris(data), format, base_iri, max_triples=limits.max_triples)
+    check_triple_count(len(triples), limits)
+    return triples, warnings
 
 
 # -- the robot model -----------------------------------------------------------------------
@@ -194,14 +211,17 @@ def laser_classes() -> frozenset[URIRef]:
     return frozenset(found)
 
 
-def model_from_srdl(triples: list, *, warnings: list[str] | None = None) -> RobotModel:
+def model_from_srdl(triples: list, *, warnings: list[str] | None = None,
+                    limits: DescriptionLimits | None = None) -> RobotModel:
     """Read the robot's links, joints, poses and collision shapes from its SRDL triples.
 
     Raises
     ------
     BadInput
-        No joints or links; a malformed number; the joints do not make one tree (a cycle,
-        two roots, a joint without its links).
+        No joints or links; a malformed number, or one beyond 1 km (:data:`MAX_MAGNITUDE`);
+        the joints do not make one tree (a cycle, two roots, a joint without its links).
+    PayloadTooLarge
+        More links or joints than ``limits`` allow (the settings' defaults if ``None``).
     """
     warnings = list(warnings or [])
     index: dict = defaultdict(lambda: defaultdict(list))
@@ -228,6 +248,7 @@ def model_from_srdl(triples: list, *, warnings: list[str] | None = None) -> Robo
     if not joint_nodes and not link_nodes:
         raise BadInput("the description has no srdl2-comp:UrdfLink and no URDF joint: it is not "
                        "an SRDL robot description", code="bad_srdl")
+    check_counts(len(link_nodes), len(joint_nodes), limits or DescriptionLimits.from_settings())
 
     lasers = laser_classes()
     links: dict[str, Link] = {}
@@ -417,4 +438,7 @@ def _finite(value, where: str) -> float:
         raise BadInput(f"{where} is not a number: {text!r}", code="bad_srdl") from None
     if not math.isfinite(number):
         raise BadInput(f"{where} is not finite: {text!r}", code="bad_srdl")
+    if abs(number) > MAX_MAGNITUDE:
+        raise BadInput(f"{where} is {text!r}, beyond {MAX_MAGNITUDE:g} (1 km, or 1000 rad): no part "
+                       "of a robot is that large", code="bad_srdl")
     return number

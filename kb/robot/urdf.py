@@ -25,7 +25,8 @@ from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, XSD
 
 from kb.errors import BadInput
-from kb.robot.model import JOINT_TYPES, Joint, Link, RobotModel, Shape, shape_box, transform
+from kb.robot.limits import DescriptionLimits, check_counts, check_triple_count, check_xml_depth
+from kb.robot.model import JOINT_TYPES, MAX_MAGNITUDE, Joint, Link, RobotModel, Shape, shape_box, transform
 from kb.literals import double
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
@@ -48,7 +49,7 @@ _LASER_NAME = re.compile(r"laser|lidar|hokuyo|sick|scan", re.IGNORECASE)
 
 def read_urdf(data: bytes, *, source: Path | None = None,
               package_paths: Mapping[str, Path] | None = None,
-              base_iri: str | None = None) -> RobotModel:
+              base_iri: str | None = None, limits: DescriptionLimits | None = None) -> RobotModel:
     """Read a URDF document into a validated robot model with its SRDL.
 
     Parameters
@@ -62,14 +63,20 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         ``package://NAME/...`` -> the folder of package NAME.
     base_iri:
         Namespace of the SRDL individuals (default ``http://knowrob.org/kb/NAME.owl#``).
+    limits:
+        What the document may cost (the settings' defaults if ``None``).
 
     Raises
     ------
     BadInput
         Not XML, declares entities, not a ``<robot>``, a missing or malformed attribute or
-        number (named), or the joints do not make one tree.
+        number (named; every number finite and within 1 km), or the joints do not make one tree.
+    PayloadTooLarge
+        Nested deeper, or more links, joints or SRDL triples, than ``limits`` allow.
     """
-    root = parse_urdf_document(data)
+    limits = limits or DescriptionLimits.from_settings()
+    root = parse_urdf_document(data, limits)
+    check_counts(len(root.findall("link")), len(root.findall("joint")), limits)
     name = root.get("name") or "robot"
     warnings: list[str] = []
     unreadable: list[str] = []
@@ -116,18 +123,25 @@ def read_urdf(data: bytes, *, source: Path | None = None,
     namespace = base_iri or default_base_iri(name)
     assign_iris(model, namespace)
     model.srdl = srdl_triples(model, namespace)
+    check_triple_count(len(model.srdl), limits)
     return model
 
 
-def parse_urdf_document(data: bytes):
+def parse_urdf_document(data: bytes, limits: DescriptionLimits | None = None):
     """The ``<robot>`` element of a URDF document, parsed safely (no entity is ever expanded).
+
+    Its nesting depth is checked first, by a streaming pass that builds nothing
+    (:func:`kb.robot.limits.check_xml_depth`).
 
     Raises
     ------
     BadInput
         Not well-formed XML (``bad_urdf``), entities or external references
         (``xml_entities_refused``), a root element other than ``<robot>`` (``bad_urdf``).
+    PayloadTooLarge
+        Elements nested deeper than ``limits`` allow (``xml_too_deep``).
     """
+    check_xml_depth(data, limits or DescriptionLimits.from_settings(), what="the URDF", malformed="bad_urdf")
     try:
         root = SafeElementTree.fromstring(data, forbid_dtd=False, forbid_entities=True,
                                           forbid_external=True)
@@ -356,13 +370,16 @@ def _format(value: float) -> str:
 
 
 def _number(value: str, where: str) -> float:
-    """Parse a finite number; the error names ``where``."""
+    """Parse a finite number within :data:`~kb.robot.model.MAX_MAGNITUDE`; the error names ``where``."""
     try:
         number = float(value)
     except ValueError:
         raise BadInput(f"{where} is not a number: {value!r}", code="bad_urdf") from None
     if not math.isfinite(number):
         raise BadInput(f"{where} is not finite: {value!r}", code="bad_urdf")
+    if abs(number) > MAX_MAGNITUDE:
+        raise BadInput(f"{where} is {value!r}, beyond {MAX_MAGNITUDE:g} (1 km, or 1000 rad): no part "
+                       "of a robot is that large", code="bad_urdf")
     return number
 
 

@@ -60,6 +60,7 @@ from rdflib.namespace import OWL, RDF, RDFS
 
 from kb.robot import kinematics
 from kb.errors import BadInput
+from kb.robot.limits import DescriptionLimits, check_chain_cost
 from kb.robot.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
 from kb.robot.model import Joint, Link, RobotModel, tree_problems
 from kb.robot.description import checked_description, description_format, document_base_iri
@@ -134,7 +135,7 @@ class Report:
 
 
 def validate_description(data: bytes, filename: str | None = None, *,
-                         max_bytes: int | None = None) -> Report:
+                         max_bytes: int | None = None, limits: DescriptionLimits | None = None) -> Report:
     """Validate a robot description: URDF, or SRDL as RDF/XML or Turtle (found from the content).
 
     Parameters
@@ -145,6 +146,8 @@ def validate_description(data: bytes, filename: str | None = None, *,
         Its name, for the report and for the base IRI of a document without one.
     max_bytes:
         Largest accepted file (default: the ``max_upload_bytes`` setting's default).
+    limits:
+        What else it may cost (:mod:`kb.robot.limits`; the settings' defaults if ``None``).
 
     Raises
     ------
@@ -152,22 +155,23 @@ def validate_description(data: bytes, filename: str | None = None, *,
         Only when ``data`` cannot be read as RDF or URDF at all: not XML or Turtle, not
         well-formed, unsafe XML entities. Everything else is a finding.
     PayloadTooLarge
-        ``data`` is larger than ``max_bytes``.
+        ``data`` is larger than ``max_bytes``, or passes one of ``limits``.
     """
     data = checked_description(data, max_bytes)
+    limits = limits or DescriptionLimits.from_settings()
     name = filename or "description"
     kind = description_format(data)
     if kind == "urdf":
-        parse_urdf_document(data)
+        parse_urdf_document(data, limits)
         try:
-            model = read_urdf(data)
+            model = read_urdf(data, limits=limits)
         except BadInput as error:
             return Report(name, _urdf_findings(error))
-        findings = _check(model.srdl, model.warnings, model)
+        findings = _check(model.srdl, model.warnings, model, limits)
     else:
         triples, warnings = parse_srdl(data, kind, base_iri=document_base_iri(filename, "robot"),
-                                       max_bytes=len(data))
-        findings = _check(triples, warnings, None)
+                                       max_bytes=len(data), limits=limits)
+        findings = _check(triples, warnings, None, limits)
     order = {severity: index for index, severity in enumerate(SEVERITIES)}
     findings.sort(key=lambda f: (order[f.severity], f.check, f.individual, f.property))
     return Report(name, findings)
@@ -175,7 +179,9 @@ def validate_description(data: bytes, filename: str | None = None, *,
 
 # -- the checks ------------------------------------------------------------------------------
 
-def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel | None) -> list[Finding]:
+def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel | None,
+           limits: DescriptionLimits) -> list[Finding]:
+    check_chain_cost(triples, limits)  # before any check whose cost grows with the chain
     store = OxigraphStore(None)
     try:
         store.add_to_graph(_DESCRIPTION, triples)
@@ -188,7 +194,7 @@ def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel
         robot = model.robot_iri if model is not None else (structure.robots[0] if structure.robots else "")
         if model is None and structure.sound:
             try:
-                model = model_from_srdl(triples, warnings=reading_warnings)
+                model = model_from_srdl(triples, warnings=reading_warnings, limits=limits)
             except BadInput as error:
                 findings.append(Finding("error", "reading", robot, "",
                                         f"the service cannot read this robot: {error.message}"))
@@ -200,7 +206,7 @@ def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel
                          for warning in model.warnings if not ("mesh" in warning and "extent" in warning)]
         else:
             findings += [Finding("warning", "reading", robot, "", warning) for warning in reading_warnings]
-        findings += _reasoning(store, triples, structure.robots)
+        findings += _reasoning(store, triples, structure.robots, limits)
     finally:
         store.close()
     return findings
@@ -583,7 +589,8 @@ ORDER BY ?individual ?class ?predicate ?object
 """ % (_AXIOMS, _INFERRED, _DESCRIPTION, _DESCRIPTION, _DESCRIPTION)
 
 
-def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str]) -> list[Finding]:
+def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str],
+               limits: DescriptionLimits) -> list[Finding]:
     findings = []
     for row in store.query(_FUNCTIONAL):
         first, second = row["first"], row["second"]
@@ -604,7 +611,7 @@ def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str
     reasoned = _axiom_predicates()
     relevant = [triple for triple in triples
                 if triple[1] in reasoned or str(triple[1]).startswith(SCHEMA_NAMESPACES)]
-    inferred = closure(relevant + list(validation_axioms()) + assumed)
+    inferred = closure(relevant + list(validation_axioms()) + assumed, limits=limits)
     # Only the inferred classes are queried; the rest of the closure need not be stored.
     store.add_to_graph(_INFERRED, [triple for triple in inferred if triple[1] == RDF.type])
     seen = set()

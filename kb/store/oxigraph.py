@@ -394,12 +394,14 @@ _PARSE_FORMATS = {"xml": ox.RdfFormat.RDF_XML, "turtle": ox.RdfFormat.TURTLE,
                   "ntriples": ox.RdfFormat.N_TRIPLES}
 
 
-def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Triple]:
+def parse_rdf(data: bytes, format: str, base_iri: str | None = None, *,
+              max_triples: int | None = None) -> list[Triple]:
     """Parse an RDF document into triples of rdflib terms (named graphs are merged).
 
     ``format`` is ``xml`` (RDF/XML), ``turtle`` or ``ntriples``. The caller makes
     untrusted RDF/XML safe first (no DTD: see :mod:`kb.robot.srdl`); this parser never
-    fetches anything.
+    fetches anything. With ``max_triples``, parsing stops after ``max_triples + 1``
+    triples, so that the caller can tell a document over its limit without reading all of it.
 
     Raises
     ------
@@ -418,8 +420,12 @@ def parse_rdf(data: bytes, format: str, base_iri: str | None = None) -> list[Tri
 
     try:
         quads = ox.parse(data, format=_PARSE_FORMATS[format], base_iri=base_iri)
-        return [(convert(q.subject), convert(q.predicate), convert(q.object)) for q in quads]
+        if max_triples is not None:
+            # The parser yields as it reads: stop at once, not after the whole document.
+            quads = itertools.islice(quads, max_triples + 1)
+        triples = [(convert(q.subject), convert(q.predicate), convert(q.object)) for q in quads]
     except SyntaxError as error:
         raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
     except ValueError as error:
         raise BadInput(f"the {format} document does not parse: {error}", code="bad_rdf") from None
+    return triples
