@@ -22,7 +22,7 @@ from kb.tokens import TokenRegistry
 #: Resource kinds and the IRI path segment each is minted under.
 RESOURCE_KINDS = ("environments", "robots", "maps")
 
-__all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
+__all__ = ["KnowledgeBase", "RESOURCE_KINDS", "without_claims_on"]
 
 T = TypeVar("T")
 
@@ -85,9 +85,7 @@ class KnowledgeBase:
         """The uploaded ``triples`` that are not about the service's own IRIs, and how many
         were left out: an upload may not speak for another resource (a robot's record, a
         map, an environment's floor height)."""
-        ours = self.settings.base_iri
-        kept = [triple for triple in triples if not str(triple[0]).startswith(ours)]
-        return kept, len(triples) - len(kept)
+        return without_claims_on(triples, self.settings.base_iri)
 
     @property
     def generation(self) -> int:
@@ -221,3 +219,10 @@ class KnowledgeBase:
         if workers is not None:
             workers.close()
         self.store.close()
+
+
+def without_claims_on(triples: list[Triple], base_iri: str) -> tuple[list[Triple], int]:
+    """The ``triples`` whose subject is not under ``base_iri``, and how many were left out
+    (:meth:`KnowledgeBase.without_claims_on_own_iris`, for work done away from the knowledge base)."""
+    kept = [triple for triple in triples if not str(triple[0]).startswith(base_iri)]
+    return kept, len(triples) - len(kept)

@@ -9,6 +9,7 @@ from rdflib.namespace import RDFS
 from kb.service.environments import environment_record, list_environments
 from kb.errors import BadInput, RoboEarthError
 from kb.mapping.grid import difference_png, read_map_server
+from kb.service.descriptions import validate_upload
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, robot_record
 from kb.service.requests import MapRequest, map_service
@@ -183,15 +184,12 @@ def _cell(term) -> dict:
 def validate():
     report, error = None, None
     if request.method == "POST":
-        from kb.robot.validate import validate_description
-
         upload = request.files.get("description")
         if upload is None or not upload.filename:
             error = "choose a file to validate"
         else:
             try:
-                report = validate_description(upload.read(), upload.filename,
-                                              max_bytes=current_kb().settings.max_upload_bytes).to_json()
+                report = validate_upload(current_kb(), upload.read(), upload.filename).to_json()
             except RoboEarthError as failure:
                 error = failure.message
     return render_template("validate.html", report=report, error=error)

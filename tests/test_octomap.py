@@ -314,17 +314,36 @@ def test_size_of_an_ot_is_checked_too():
         read_octomap(header_replaced(data, b"size 103937", b"size 103936"))
 
 
-@pytest.mark.parametrize("res", [b"0", b"-0.08", b"nan", b"inf", b"-inf", b"abc"])
+@pytest.mark.parametrize("res", [b"0", b"-0.08", b"nan", b"inf", b"-inf", b"1e-300", b"0.0009",
+                                 b"100.5", b"1e300"])
 def test_bad_resolution(geb079, res):
-    with pytest.raises(BadInput, match="res"):
+    with pytest.raises(BadInput, match="resolution must be from 0.001 to 100 metres"):
         read_octomap(header_replaced(geb079, b"res 0.08", b"res " + res))
+
+
+def test_resolution_that_is_no_number(geb079):
+    with pytest.raises(BadInput, match="res"):
+        read_octomap(header_replaced(geb079, b"res 0.08", b"res abc"))
+
+
+@pytest.mark.parametrize("res", [b"0.001", b"100"])
+def test_resolutions_at_the_bounds_are_read(geb079, res):
+    assert read_octomap(header_replaced(geb079, b"res 0.08", b"res " + res)).resolution == float(res)
 
 
 def test_bad_legacy_resolution():
     data = shared_file("octomaps/simple_legacy_2010.bt").read_bytes()
-    for res in (0.0, -1.0, math.nan, math.inf):
+    for res in (0.0, -1.0, math.nan, math.inf, 1e-300, 1e300):
         with pytest.raises(BadInput, match="resolution"):
             read_octomap(data[:4] + struct.pack("<d", res) + data[12:])
+
+
+@pytest.mark.parametrize("origin, size", [([32767, 0, 0], 2), ([-32769, 0, 0], 1), ([0, 40000, 0], 1),
+                                          ([0, 0, 0], 0)])
+def test_every_leaf_lies_within_the_key_range(origin, size):
+    with pytest.raises(BadInput, match="outside the octree's key range"):
+        OctoMap(0.1, "OcTree", np.array([[0, 0, 0], origin]), np.array([1, size]),
+                np.full(2, OCCUPIED_LOG_ODDS))
 
 
 @pytest.mark.parametrize("tree_id", [b"CountingOcTree", b"OcTreeFoo", b"ColorOcTree2"])

@@ -32,7 +32,7 @@ z for bit 2 (octomap's ``computeChildKey``).
 Untrusted input: every read is bounds-checked; a file is rejected with
 :class:`~kb.errors.BadInput` when it is truncated, has bytes after its last node,
 declares a ``size`` that is not the number of nodes it holds, more than
-:data:`MAX_NODES` nodes, a resolution that is not a finite positive number, an unknown
+:data:`MAX_NODES` nodes, a resolution outside 1 mm to 100 m, an unknown
 tree type, a node below depth 16, or a NaN log-odds. Memory is allocated only after the
 structure has been counted, so it is proportional to what the file really holds.
 """
@@ -60,6 +60,12 @@ MAX_HEADER_BYTES = 64 * 1024
 
 TREE_DEPTH = 16
 KEY_OFFSET = 32768  # octomap's tree_max_val: key of voxel index 0
+
+#: The resolutions (metres) a map may have. octomap accepts any double, but a tree of
+#: 2**16 voxels a side at 1e-300 m spans nothing, so heights in metres fall outside its key
+#: range; below 1 mm no sensor maps, above 100 m a voxel is bigger than any building.
+MIN_RESOLUTION = 0.001
+MAX_RESOLUTION = 100.0
 
 BT_HEADER = b"# Octomap OcTree binary file"
 OT_HEADER = b"# Octomap OcTree file"
@@ -133,12 +139,15 @@ class OctoMap:
         if self.tree_type not in OT_NODE_DATA_BYTES:
             raise BadInput(f"tree_type must be one of {', '.join(OT_NODE_DATA_BYTES)}, "
                            f"got {self.tree_type!r}")
-        resolution = float(self.resolution)
-        if not (math.isfinite(resolution) and resolution > 0):
-            raise BadInput(f"resolution must be a finite number > 0 metres, got {self.resolution!r}")
+        resolution = check_resolution(self.resolution)
         for name, value in (("resolution", resolution), ("origin", origin), ("size", size),
                             ("log_odds", log_odds), ("color", color)):
             object.__setattr__(self, name, value)
+        if n > 0:
+            low, high = self._bounds
+            if (low < -KEY_OFFSET).any() or (high > KEY_OFFSET).any() or (size < 1).any():
+                raise BadInput("a leaf lies outside the octree's key range [-32768, 32768) voxels "
+                               f"(the leaves span {low.tolist()} to {high.tolist()})", code="bad_octomap")
 
     @property
     def leaf_count(self) -> int:
@@ -469,10 +478,27 @@ def _read_legacy_bt(data: bytes) -> OctoMap:
     return _read_bt_stream(data, 16, size, resolution, "OcTree")
 
 
+def check_resolution(resolution: object) -> float:
+    """``resolution`` as a float, if it is a number of metres from :data:`MIN_RESOLUTION` to
+    :data:`MAX_RESOLUTION`.
+
+    Raises
+    ------
+    BadInput
+        It is not a number in that range (``bad_octomap``).
+    """
+    try:
+        value = float(resolution)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (MIN_RESOLUTION <= value <= MAX_RESOLUTION):
+        raise BadInput(f"OctoMap resolution must be from {MIN_RESOLUTION} to {MAX_RESOLUTION:g} metres, "
+                       f"got {resolution!r}", code="bad_octomap")
+    return value
+
+
 def _check_header_values(declared_size: int, resolution: float) -> None:
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise BadInput(f"OctoMap resolution must be a finite number > 0 metres, got {resolution!r}",
-                       code="bad_octomap")
+    check_resolution(resolution)
     if declared_size > MAX_NODES:
         raise BadInput(f"OctoMap 'size' claims {declared_size} nodes, more than the "
                        f"{MAX_NODES} this service reads", code="octomap_too_large")
@@ -633,9 +659,7 @@ def write_bt(octomap: OctoMap) -> bytes:
         A leaf is misaligned, outside the tree, overlaps another, or covers the whole
         tree (which ``.bt`` cannot express).
     """
-    resolution = float(octomap.resolution)
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise BadInput(f"resolution must be a finite number > 0 metres, got {octomap.resolution!r}")
+    resolution = check_resolution(octomap.resolution)
     origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
     size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
     occupied = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1) >= np.float32(0.0)

@@ -23,8 +23,7 @@ from kb.literals import double, now_literal
 from kb.service.maps import (content_map_id, file_triples, map_header, read_map,
                      store_file, store_grid_files)
 from kb.mapping.octomap import OT_HEADER, OctoMap, read_octomap
-from kb.robot.description import description_format, document_base_iri
-from kb.robot.srdl import parse_srdl
+from kb.service.descriptions import read_rdf_description
 from kb.store import Triple
 from kb.vocab import KNOWROB, RE, ROBOEARTH
 
@@ -50,26 +49,6 @@ def check_floor_height(value: object) -> float:
         raise BadInput(f"floor_height must be a finite number of metres, got {value!r}",
                        code="bad_floor_height")
     return height
-
-
-def read_rdf_document(knowledge_base: KnowledgeBase, data: bytes, name: str | None) -> list[Triple]:
-    """The triples of an uploaded RDF/XML or Turtle document, read as safely as an SRDL
-    (no external entity, no entity bomb) and with KnowRob's IRIs normalised.
-
-    Raises
-    ------
-    BadInput
-        It is not RDF (a URDF, say) or does not parse.
-    """
-    kind = description_format(data)
-    if kind == "urdf":
-        raise BadInput(f"{name or 'the file'} is a URDF, not an RDF document", code="bad_description")
-    triples, _ = parse_srdl(data, kind, base_iri=document_base_iri(name, "description"),
-                            max_bytes=knowledge_base.settings.max_upload_bytes)
-    # What a document says about the service's own resources (an environment's floor
-    # height, a map) is the service's to say: those triples are left out.
-    kept, _ = knowledge_base.without_claims_on_own_iris(triples)
-    return kept
 
 
 def environment_exists(knowledge_base: KnowledgeBase, uid: str) -> bool:
@@ -101,7 +80,7 @@ def register_environment(knowledge_base: KnowledgeBase, uid: str, *, octomap: by
     described = None
     if description is not None:
         check_size(knowledge_base, description, "description")
-        described = read_rdf_document(knowledge_base, description, description_name)
+        described = read_rdf_description(knowledge_base, description, description_name)
     environment = URIRef(knowledge_base.iri("environments", uid))
     triples: list[Triple] = [
         (environment, RDF.type, RE.Environment),
@@ -252,7 +231,7 @@ def attach_semantic_map(knowledge_base: KnowledgeBase, uid: str, data: bytes,
     """
     facts = environment_facts(knowledge_base, uid)
     check_size(knowledge_base, data, "semantic map")
-    triples = read_rdf_document(knowledge_base, data, name)
+    triples = read_rdf_description(knowledge_base, data, name)
     individuals = sorted({str(s) for s, p, o in triples
                           if p == RDF.type and o == KNOWROB.SemanticEnvironmentMap})
     if not individuals:

@@ -26,10 +26,11 @@ from kb.errors import Conflict, NotFound
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, now_literal
-from kb.robot.description import LaserInfo, RobotInfo, read_robot_description, robot_info
+from kb.robot.description import LaserInfo, RobotInfo, robot_info
 from kb.robot.model import RobotModel
 from kb.robot.reasoning import closure
 from kb.robot.srdl import model_from_srdl
+from kb.service.descriptions import reason_robot
 from kb.vocab import RE
 
 __all__ = ["register_robot", "load_robot_model", "derive_robot_facts", "kinematic_chain",
@@ -53,7 +54,10 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     Raises
     ------
     PayloadTooLarge
-        The description exceeds the ``max_upload_bytes`` setting.
+        The description exceeds the ``max_upload_bytes`` setting or one of the
+        ``description_*`` limits (:mod:`kb.service.descriptions`).
+    ServiceBusy
+        Every process reading descriptions was busy for the whole time limit.
     BadInput
         Anything :func:`read_robot_description` or :func:`robot_info` refuses; nothing is stored.
     Conflict
@@ -61,14 +65,11 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     """
     check_uid(uid)
     record = knowledge_base.iri("robots", uid)
-    model = read_robot_description(data, filename, max_bytes=knowledge_base.settings.max_upload_bytes)
-    model.srdl, dropped = knowledge_base.without_claims_on_own_iris(model.srdl)
-    if dropped:
-        model.warnings.append(f"{dropped} triple(s) about the service's own IRIs "
-                              f"({knowledge_base.settings.base_iri}...) were left out of the description")
-    info = robot_info(model, laser=laser)
+    # Read, checked against the limits and reasoned over in a bounded child process.
+    reasoned = reason_robot(knowledge_base, data, filename, laser=laser)
+    model, info = reasoned.model, reasoned.info
     description = model.srdl + _record_triples(record, uid, model)
-    inferred = closure(model.srdl) + _derived_triples(record, model, info)
+    inferred = reasoned.inferred + _derived_triples(record, model, info)
     with knowledge_base.writing:
         if not replace and robot_exists(knowledge_base, uid):
             raise Conflict(f"a robot is registered under {uid!r} already; choose another uid",
