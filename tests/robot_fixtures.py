@@ -51,3 +51,29 @@ MOBILE = urdf(
      {"name": "mast_joint", "type": "prismatic", "parent": "base_link", "child": "mast",
       "xyz": "0 0 0.95", "axis": "0 0 1", "limit": (0, 0.5)}],
     name="mobile")
+
+
+# -- hostile descriptions (issue 11's attacks) ------------------------------------------
+
+def chain_urdf(links: int) -> bytes:
+    """One kinematic chain of ``links`` links (500: about 63 KB, a million inferred triples)."""
+    names = [f"l{number}" for number in range(links)]
+    return urdf(names, [{"name": f"j{number}", "parent": names[number - 1], "child": names[number],
+                         "xyz": "0 0 0.01"} for number in range(1, links)], name="chain")
+
+
+def star_urdf(links: int) -> bytes:
+    """``links`` links, every one but the root on a joint of its own to the root."""
+    names = [f"l{number}" for number in range(links)]
+    return urdf(names, [{"name": f"j{number}", "parent": "l0", "child": names[number]}
+                        for number in range(1, links)], name="star")
+
+
+def nested_rdfxml(levels: int) -> bytes:
+    """``levels`` nested ``rdf:Description`` elements, each inside a property of the one
+    above (16,000 levels: 768 KB; pyoxigraph's parse time grows with the square of it)."""
+    opening = b"<rdf:Description><ex:p>" * levels
+    closing = b"</ex:p></rdf:Description>" * levels
+    return (b'<?xml version="1.0"?>\n<rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#" '
+            b'xmlns:ex="http://example.org/ns#"><rdf:Description rdf:about="http://example.org/top"><ex:p>'
+            + opening + b"<rdf:Description/>" + closing + b"</ex:p></rdf:Description></rdf:RDF>\n")

@@ -169,7 +169,7 @@ def check_chain_cost(triples: Iterable[Triple], limits: DescriptionLimits) -> in
     closure of the two transitive properties holds one triple each way per pair of a node
     and a node it reaches, which is counted here by walking from every node, stopping as
     soon as the count passes the limit (so the walk costs at most the limit). The depth is
-    the longest walk from a root, in joints (every second node).
+    the longest walk from a root, in joints (every second step).
 
     Returns the number of chain triples the closure will hold.
 
@@ -201,7 +201,9 @@ def check_chain_cost(triples: Iterable[Triple], limits: DescriptionLimits) -> in
             parents[child] -= 1
             if parents[child] == 0:
                 frontier.append(child)
-    joints = (max(depth.values(), default=0) + 1) // 2  # link, joint, link, joint ...
+    # Steps alternate link -> joint -> link (KnowRob's robot individual adds one step
+    # before the root link), so a chain of n joints is 2n or 2n + 1 steps long.
+    joints = max(depth.values(), default=0) // 2
     if joints > limits.max_chain_depth:
         raise _refuse(f"the robot's kinematic chain is {joints} joints deep", limits.max_chain_depth,
                       "description_max_chain_depth", "chain_too_deep")
