@@ -13,8 +13,9 @@ process, started on first use, that has imported :data:`PRELOAD` once, so a chil
 fork (a few milliseconds), not an interpreter start and the imports (about a second).
 The threaded server itself never forks (forking a threaded process can deadlock). Every
 child asks the kernel for SIGKILL when its parent, the forkserver, ends
-(``PR_SET_PDEATHSIG``), and the forkserver ends when the server process does (its pipe to
-the server closes), so no child outlives the server, however the server ends.
+(``PR_SET_PDEATHSIG``), and the forkserver ends when the server process does (its "alive"
+pipe from the server closes; each child closes its own copy of that pipe first), so no
+child outlives the server, however the server ends.
 
 Memory is measured as the child's private memory (``/proc/PID/smaps_rollup``:
 ``Private_Clean + Private_Dirty``), which is what the child has grown by since the fork:
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import signal
 import sys
@@ -202,7 +204,26 @@ def die_with_parent() -> None:
         log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
 
 
+def _release_forkserver() -> None:
+    """Close this child's copy of the forkserver's "alive" pipe.
+
+    multiprocessing hands every child of the forkserver the writing end of the pipe whose
+    end-of-file tells the forkserver that the server has gone (so that children could start
+    children of their own). Held by a working child, it would keep the forkserver, and so
+    the child's parent-death signal, alive after the server died.
+    """
+    server = getattr(multiprocessing.forkserver, "_forkserver", None)
+    descriptor = getattr(server, "_forkserver_alive_fd", None)
+    if descriptor is not None:
+        try:
+            os.close(descriptor)
+        except OSError:
+            pass
+        server._forkserver_alive_fd = None
+
+
 def _child(function: Callable, args: Sequence, sender, server_pid: int) -> None:
+    _release_forkserver()
     die_with_parent()
     # The server may have ended between the fork and the prctl: then nobody waits for us.
     try:

@@ -182,14 +182,15 @@ def _cell(term) -> dict:
 
 @ui.route("/validate", methods=["GET", "POST"])
 def validate():
-    report, error = None, None
+    report, error, status = None, None, 200
     if request.method == "POST":
         upload = request.files.get("description")
         if upload is None or not upload.filename:
-            error = "choose a file to validate"
+            error, status = "choose a file to validate", 400
         else:
             try:
                 report = validate_upload(current_kb(), upload.read(), upload.filename).to_json()
             except RoboEarthError as failure:
-                error = failure.message
-    return render_template("validate.html", report=report, error=error)
+                # The page says why, with the status the API would answer (413 at a limit).
+                error, status = failure.message, failure.status
+    return render_template("validate.html", report=report, error=error), status

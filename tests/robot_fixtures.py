@@ -56,8 +56,9 @@ MOBILE = urdf(
 # -- hostile descriptions (issue 11's attacks) ------------------------------------------
 
 def chain_urdf(links: int) -> bytes:
-    """One kinematic chain of ``links`` links (500: about 63 KB, a million inferred triples)."""
-    names = [f"l{number}" for number in range(links)]
+    """One kinematic chain of ``links`` links ending in a laser (500: about 70 KB, a million
+    inferred triples)."""
+    names = [f"l{number}" for number in range(links - 1)] + ["base_laser"]
     return urdf(names, [{"name": f"j{number}", "parent": names[number - 1], "child": names[number],
                          "xyz": "0 0 0.01"} for number in range(1, links)], name="chain")
 

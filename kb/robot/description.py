@@ -15,7 +15,7 @@ from pathlib import Path
 
 from kb.errors import BadInput, PayloadTooLarge
 from kb.robot import kinematics
-from kb.robot.limits import DescriptionLimits
+from kb.robot.limits import DescriptionLimits, check_chain_cost
 from kb.robot.model import RobotModel
 from kb.robot.srdl import model_from_srdl, parse_srdl
 from kb.robot.urdf import read_urdf
@@ -147,11 +147,16 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
     limits = limits or DescriptionLimits.from_settings()
     kind = description_format(data)
     if kind == "urdf":
-        return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri,
-                         limits=limits)
-    triples, warnings = parse_srdl(data, kind, base_iri=base_iri or document_base_iri(filename, "robot"),
-                                   max_bytes=len(data), limits=limits)
-    return model_from_srdl(triples, warnings=warnings, limits=limits)
+        model = read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri,
+                          limits=limits)
+    else:
+        triples, warnings = parse_srdl(data, kind, base_iri=base_iri or document_base_iri(filename, "robot"),
+                                       max_bytes=len(data), limits=limits)
+        model = model_from_srdl(triples, warnings=warnings, limits=limits)
+    # Before anything walks the chains (the kinematics, the reasoner): their cost grows
+    # with links x chain depth.
+    check_chain_cost(model.srdl, limits)
+    return model
 
 
 def robot_info(model: RobotModel, *, laser: str | None = None,

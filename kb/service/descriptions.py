@@ -100,10 +100,8 @@ def read_rdf_description(knowledge_base: KnowledgeBase, data: bytes, name: str |
 
 def validate_upload(knowledge_base: KnowledgeBase, data: bytes, filename: str | None) -> Report:
     """:func:`kb.robot.validate.validate_description` of an upload, within the limits, in a bounded child."""
-    from kb.robot.validate import validate_description  # pyshacl: imported by the validator only
-
     return knowledge_base.component(description_runner).run(
-        validate_description, data, filename, knowledge_base.settings.max_upload_bytes,
+        _validate, data, filename, knowledge_base.settings.max_upload_bytes,
         description_limits(knowledge_base))
 
 
@@ -131,3 +129,9 @@ def _read_rdf(data: bytes, name: str | None, base_iri: str, max_bytes: int,
     # height, a map) is the service's to say: those triples are left out.
     kept, _ = without_claims_on(triples, base_iri)
     return kept
+
+
+def _validate(data: bytes, filename: str | None, max_bytes: int, limits: DescriptionLimits) -> Report:
+    from kb.robot.validate import validate_description  # pyshacl: imported where it is used
+
+    return validate_description(data, filename, max_bytes=max_bytes, limits=limits)
