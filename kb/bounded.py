@@ -99,6 +99,13 @@ class BoundedRunner:
         finally:
             self._slots.release()
 
+    def warm(self) -> None:
+        """Start the forkserver now, in the background (it imports :data:`PRELOAD`, about a
+        second), so that the first :meth:`run` does not wait for it."""
+        _context()
+        threading.Thread(target=multiprocessing.forkserver.ensure_running, name="forkserver start",
+                         daemon=True).start()
+
     def close(self) -> None:
         """Kill every running child; later :meth:`run` calls fail."""
         with self._lock:

@@ -10,6 +10,7 @@ from flask import Flask, current_app, jsonify
 
 import kb
 from kb.knowledge import KnowledgeBase
+from kb.service.descriptions import description_runner
 from kb.settings import Settings
 from server.errors import register_error_handlers
 
@@ -45,6 +46,9 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         # A knowledge base made here is this process's to close: flush the store and end
         # the query workers when the server exits (gunicorn's worker, `roboearth serve`).
         atexit.register(knowledge_base.close)
+        # Uploaded descriptions are read in children of a forkserver: start it now, so that
+        # the first upload does not wait for its imports.
+        knowledge_base.component(description_runner).warm()
     # Werkzeug refuses bodies over this before a view reads them (answered as 413).
     app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
     init_knowledge_base(app, knowledge_base)

@@ -148,10 +148,13 @@ def robot_info_command(description: str, laser: str | None, joints: tuple[str, .
     from pathlib import Path
 
     from kb.robot.description import read_robot_description, robot_info
+    from kb.robot.limits import DescriptionLimits
+    from kb.settings import Settings
 
     path = Path(description)
     packages = {name: Path(folder) for name, folder in map(_package_path, package_paths)}
-    model = read_robot_description(path.read_bytes(), path.name, source=path, package_paths=packages)
+    model = read_robot_description(path.read_bytes(), path.name, source=path, package_paths=packages,
+                                   limits=DescriptionLimits.from_settings(Settings.load()))
     info = robot_info(model, laser=laser, joint_positions=dict(map(_joint_value, joints)))
     for warning in info.warnings:
         click.echo(f"warning: {warning}", err=True)
@@ -239,13 +242,16 @@ def validate_command(files: tuple[str, ...], output_format: str) -> None:
     import json
     from pathlib import Path
 
+    from kb.robot.limits import DescriptionLimits
     from kb.robot.validate import validate_description
+    from kb.settings import Settings
 
+    limits = DescriptionLimits.from_settings(Settings.load())
     results: list[dict] = []
     unreadable = errors = 0
     for name in files:
         try:
-            report = validate_description(Path(name).read_bytes(), name)
+            report = validate_description(Path(name).read_bytes(), name, limits=limits)
         except (RoboEarthError, OSError) as error:
             unreadable += 1
             message = error.message if isinstance(error, RoboEarthError) else str(error)

@@ -30,7 +30,7 @@ from kb.robot.description import LaserInfo, RobotInfo, robot_info
 from kb.robot.model import RobotModel
 from kb.robot.reasoning import closure
 from kb.robot.srdl import model_from_srdl
-from kb.service.descriptions import reason_robot
+from kb.service.descriptions import description_limits, reason_robot
 from kb.vocab import RE
 
 __all__ = ["register_robot", "load_robot_model", "derive_robot_facts", "kinematic_chain",
@@ -91,7 +91,8 @@ def load_robot_model(knowledge_base: KnowledgeBase, uid: str) -> RobotModel:
     triples = knowledge_base.run("graph", graph=record)
     if not triples:
         raise NotFound(f"no robot is registered under {uid!r}")
-    return model_from_srdl([triple for triple in triples if triple[0] != record])
+    return model_from_srdl([triple for triple in triples if triple[0] != record],
+                           limits=description_limits(knowledge_base))
 
 
 def stored_robot_info(knowledge_base: KnowledgeBase, uid: str) -> RobotInfo:
@@ -120,7 +121,8 @@ def derive_robot_facts(knowledge_base: KnowledgeBase, uid: str, *, laser: str | 
     model = load_robot_model(knowledge_base, uid)
     info = robot_info(model, laser=laser)
     knowledge_base.store.replace_graph(inferred_graph(record),
-                                       closure(model.srdl) + _derived_triples(record, model, info))
+                                       closure(model.srdl, limits=description_limits(knowledge_base))
+                                       + _derived_triples(record, model, info))
     return info
 
 
