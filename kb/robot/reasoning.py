@@ -94,7 +94,11 @@ def useful_inferences(inferred: Iterable[Triple], asserted: list[Triple]) -> lis
                     if p == RDF.type and isinstance(o, URIRef) and str(o).startswith(SCHEMA_NAMESPACES)
                     and o not in (OWL.NamedIndividual, OWL.Thing)}
     individuals = {s for s, _, _ in asserted if isinstance(s, (URIRef, BNode))} - schema_terms
-    return [(s, p, o) for s, p, o in set(inferred) - known
+    # The reasoner makes a new object for every term of every triple: the asserted ones
+    # stand in for them, so that the result holds each term once (and pickles small).
+    terms = {term: term for triple in asserted for term in triple}
+    one = terms.setdefault
+    return [(one(s, s), one(p, p), one(o, o)) for s, p, o in set(inferred) - known
             if s in individuals and isinstance(o, (URIRef, BNode))
             and (p == RDF.type and not str(o).startswith(SCHEMA_NAMESPACES)
                  or not str(p).startswith(SCHEMA_NAMESPACES))]
