@@ -8,8 +8,8 @@ Against gunicorn (one process, 8 threads, as README says production runs) on loo
   loop the 500-link chain into the reasoner (each stopped in its child at the time or
   memory limit); each printed with its ratio to the peer;
 - the 500-link chain URDF: time until it is refused (median of 5), and the peak resident
-  memory of the server process (gunicorn's worker: the children are not in it) over all
-  the hostile cases;
+  memory of the server process (gunicorn's worker: the children are not in it) over the
+  whole run, the hostile cases included;
 - registering KnowRob's PR2.owl over HTTP (POST /api/robots, median of 5), against the
   same reading and reasoning done in the calling process (the peer, what main did).
 """
@@ -30,13 +30,9 @@ from pathlib import Path
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY))
 
-from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.robot.description import read_robot_description, robot_info  # noqa: E402
 from kb.robot.reasoning import closure  # noqa: E402
-from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
-from kb.service.requests import MapRequest, map_service  # noqa: E402
-from kb.settings import Settings  # noqa: E402
-from tests.live_server import descendants, rss_mib, running_server  # noqa: E402
+from tests.live_server import descendants, rss_mib, running_server, seed_demo_data  # noqa: E402
 from tests.robot_fixtures import chain_urdf, nested_rdfxml  # noqa: E402
 from tests.service_client import multipart  # noqa: E402
 
@@ -45,17 +41,6 @@ RUNS = 5
 PROBES = 200  # requests per latency figure
 UNCAPPED = {"ROBOEARTH_DESCRIPTION_MAX_CHAIN_DEPTH": "100000",
             "ROBOEARTH_DESCRIPTION_MAX_CHAIN_CLOSURE": "100000000"}
-
-
-def seeded(data: Path) -> tuple[str, str]:
-    knowledge_base = KnowledgeBase(Settings.load({"data": str(data)}, environ={}))
-    try:
-        seed_demo(knowledge_base)
-        answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
-        token = knowledge_base.tokens.create("benchmark")
-    finally:
-        knowledge_base.close()
-    return token, next(entry["links"]["pgm"] for entry in answer["maps"] if entry["kind"] == "localization")
 
 
 def request(url: str, body: bytes | None = None, headers: dict | None = None) -> tuple[int, bytes]:
@@ -86,18 +71,37 @@ def latencies(server, download: str) -> dict[str, float]:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
+class Peak:
+    """The peak resident memory of the server process (gunicorn's worker) while the block runs."""
+
+    def __init__(self, server) -> None:
+        self.app = app_process(server)
+        self.stop = threading.Event()
+        self.peak = 0.0
+        self.thread = threading.Thread(target=self._watch)
+
+    def __enter__(self) -> Peak:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+
+    def _watch(self) -> None:
+        while not self.stop.is_set():
+            self.peak = max(self.peak, rss_mib(self.app))
+            time.sleep(0.02)
+
+
 class Hostile:
-    """``clients`` threads looping uploads of ``payloads`` until stopped; the peak RSS of
-    the server process meanwhile."""
+    """``clients`` threads looping uploads of ``payloads`` until stopped."""
 
     def __init__(self, server, token: str, payloads: list[tuple[bytes, str]], clients: int) -> None:
         self.server, self.token, self.payloads = server, token, payloads
         self.stop = threading.Event()
         self.outcomes: list[str] = []
-        self.peak = 0.0
-        self.app = app_process(server)
         self.threads = [threading.Thread(target=self._loop, args=(n,)) for n in range(clients)]
-        self.threads.append(threading.Thread(target=self._watch))
 
     def __enter__(self) -> Hostile:
         for thread in self.threads:
@@ -117,11 +121,6 @@ class Hostile:
             status, answer = upload(self.server, self.token, f"hostile-{number}-{count}", data, name)
             self.outcomes.append(f"{status} {answer.get('error', {}).get('code', '')}")
             count += 1
-
-    def _watch(self) -> None:
-        while not self.stop.is_set():
-            self.peak = max(self.peak, rss_mib(self.app))
-            time.sleep(0.02)
 
 
 def app_process(server) -> int:
@@ -155,9 +154,11 @@ def main() -> None:
           f"100,000 nested rdf:Description {len(deep) / 2**20:.1f} MB")
     peaks = []
     with tempfile.TemporaryDirectory() as folder:
-        token, download = seeded(Path(folder) / "data")
-        with running_server(Path(folder) / "data", Path(folder) / "gunicorn.log", gunicorn=True) as server:
+        token, download = seed_demo_data(Path(folder) / "data")
+        with running_server(Path(folder) / "data", Path(folder) / "gunicorn.log", gunicorn=True) as server, \
+                Peak(server) as memory:
             latencies(server, download)  # warm up
+            idle_rss = rss_mib(memory.app)
             peer = latencies(server, download)
             refused = []
             for _ in range(RUNS):
@@ -168,7 +169,6 @@ def main() -> None:
             code = answer["error"]["code"]
             with Hostile(server, token, [(chain, "chain.urdf"), (deep, "deep.owl")], clients=4) as hostile:
                 during_refusals = latencies(server, download)
-            peaks.append(hostile.peak)
             refusals = sorted(set(hostile.outcomes))
             registrations = []
             for run in range(RUNS):
@@ -177,10 +177,10 @@ def main() -> None:
                 registrations.append(time.perf_counter() - started)
                 assert status == 201, answer
             laser, box = answer["laser"]["height"], answer["bounding_box"]
-            idle_rss = rss_mib(app_process(server))
-        environment = {**UNCAPPED}
+            after_rss = rss_mib(memory.app)
+        peaks.append(memory.peak)
         with running_server(Path(folder) / "data", Path(folder) / "uncapped.log", gunicorn=True,
-                            environment=environment) as server:
+                            environment=UNCAPPED) as server, Peak(server) as memory:
             latencies(server, download)
             uncapped_peer = latencies(server, download)
             started = time.perf_counter()
@@ -189,8 +189,8 @@ def main() -> None:
             stopped_code = answer["error"]["code"]
             with Hostile(server, token, [(chain, "chain.urdf")], clients=2) as hostile:
                 during_reasoning = latencies(server, download)
-            peaks.append(hostile.peak)
             reasoned = sorted(set(hostile.outcomes))
+        peaks.append(memory.peak)
 
     def row(name: str, figures: dict[str, float], against: dict[str, float]) -> None:
         print(f"  {name:<58} /healthz {figures['healthz']:6.2f} ms ({figures['healthz'] / against['healthz']:4.2f}x)"
@@ -204,8 +204,9 @@ def main() -> None:
     print(f"  outcomes of the hostile uploads: refused {refusals}; reasoned {reasoned}")
     print(f"500-link chain URDF: refused ({code}) in {statistics.median(refused) * 1000:.1f} ms (median of {RUNS}); "
           f"with the chain caps lifted, stopped in its child ({stopped_code}) after {stopped:.2f} s")
-    print(f"server process (gunicorn worker) resident memory: {idle_rss:.0f} MiB idle, peak {max(peaks):.0f} MiB "
-          "under the hostile uploads (goal < 300 MB)")
+    print(f"server process (gunicorn worker) resident memory: {idle_rss:.0f} MiB idle, {after_rss:.0f} MiB after "
+          f"everything (5 PR2s stored); peak {max(peaks):.0f} MiB over the whole run, hostile uploads included "
+          "(goal < 300 MB)")
     in_process = pr2_in_process()
     over_http = statistics.median(registrations)
     print(f"PR2.owl registration over HTTP, read and reasoned in a child: {over_http:.3f} s (median of {RUNS}; "

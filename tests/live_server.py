@@ -126,3 +126,21 @@ def rss_mib(pid: int) -> float:
     except OSError:
         pass
     return 0.0
+
+
+def seed_demo_data(data_dir: Path) -> tuple[str, str]:
+    """Store the demo environment and robot in ``data_dir``, make their maps and a write
+    token; return the token and the URL path of the localization map's PGM download."""
+    from kb.knowledge import KnowledgeBase
+    from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
+    from kb.service.requests import MapRequest, map_service
+    from kb.settings import Settings
+
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(data_dir)}, environ={}))
+    try:
+        seed_demo(knowledge_base)
+        answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+        token = knowledge_base.tokens.create("tester")
+    finally:
+        knowledge_base.close()
+    return token, next(entry["links"]["pgm"] for entry in answer["maps"] if entry["kind"] == "localization")

@@ -20,13 +20,10 @@ from pathlib import Path
 
 import pytest
 
-from kb.knowledge import KnowledgeBase
 from kb.robot.description import read_robot_description, robot_info
-from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
-from kb.service.requests import MapRequest, map_service
-from kb.settings import Settings
+from kb.service.demo import DEMO_ENVIRONMENT
 from tests.conftest import shared_file
-from tests.live_server import alive, descendants, rss_mib, running_server
+from tests.live_server import alive, descendants, rss_mib, running_server, seed_demo_data
 from tests.robot_fixtures import chain_urdf, nested_rdfxml, star_urdf
 from tests.service_client import multipart
 
@@ -34,23 +31,10 @@ from tests.service_client import multipart
 TIME_LIMIT = 4
 
 
-def _seed(data: Path) -> tuple[str, str]:
-    """The demo data, a token, and the URL path of a map download."""
-    knowledge_base = KnowledgeBase(Settings.load({"data": str(data)}, environ={}))
-    try:
-        seed_demo(knowledge_base)
-        answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
-        token = knowledge_base.tokens.create("attacker")
-    finally:
-        knowledge_base.close()
-    download = next(entry["links"]["pgm"] for entry in answer["maps"] if entry["kind"] == "localization")
-    return token, download
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("harden")
-    token, download = _seed(root / "data")
+    token, download = seed_demo_data(root / "data")
     with running_server(root / "data", root / "gunicorn.log", gunicorn=True) as live:
         live.token, live.download = token, download
         yield live
@@ -161,7 +145,7 @@ def test_the_pr2_registers_with_the_same_laser_and_box(server):
 
 @pytest.fixture
 def uncapped(tmp_path):
-    token, download = _seed(tmp_path / "data")
+    token, download = seed_demo_data(tmp_path / "data")
     environment = {"ROBOEARTH_DESCRIPTION_MAX_CHAIN_DEPTH": "100000",
                    "ROBOEARTH_DESCRIPTION_MAX_CHAIN_CLOSURE": "100000000",
                    "ROBOEARTH_DESCRIPTION_TIME_LIMIT": str(TIME_LIMIT),
