@@ -30,12 +30,13 @@ from functools import lru_cache
 from rdflib.namespace import OWL, RDFS
 
 from kb.errors import BadInput, PayloadTooLarge
+from kb.robot.model import RobotModel
 from kb.settings import Settings
 from kb.store import Triple
 from kb.vocab import SRDL2_COMP
 
 __all__ = ["DescriptionLimits", "check_xml_depth", "check_counts", "check_triple_count",
-           "check_chain_cost", "chain_properties"]
+           "check_chain_cost", "chain_properties", "model_chain_edges"]
 
 
 @dataclass(frozen=True)
@@ -160,6 +161,17 @@ def chain_properties() -> tuple[frozenset, frozenset]:
                     other.add(obj)
                     changed = True
     return frozenset(forward), frozenset(backward)
+
+
+def model_chain_edges(model: RobotModel) -> list[tuple]:
+    """A robot model's kinematic chain as the steps :func:`check_chain_cost` counts
+    (link ``succeedingJoint`` joint, joint ``succeedingLink`` link), before its SRDL exists."""
+    edges = []
+    for joint in model.joints.values():
+        node = ("joint", joint.name)  # a URDF joint may share its name with a link
+        edges.append((("link", joint.parent), SRDL2_COMP.succeedingJoint, node))
+        edges.append((node, SRDL2_COMP.succeedingLink, ("link", joint.child)))
+    return edges
 
 
 def check_chain_cost(triples: Iterable[Triple], limits: DescriptionLimits) -> int:

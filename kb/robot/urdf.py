@@ -25,7 +25,8 @@ from rdflib import Graph, Literal, URIRef
 from rdflib.namespace import OWL, RDF, RDFS, XSD
 
 from kb.errors import BadInput
-from kb.robot.limits import DescriptionLimits, check_counts, check_triple_count, check_xml_depth
+from kb.robot.limits import (DescriptionLimits, check_chain_cost, check_counts, check_triple_count,
+                             check_xml_depth, model_chain_edges)
 from kb.robot.model import JOINT_TYPES, MAX_MAGNITUDE, Joint, Link, RobotModel, Shape, shape_box, transform
 from kb.literals import double
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
@@ -120,6 +121,8 @@ def read_urdf(data: bytes, *, source: Path | None = None,
         joints[joint.name] = joint
 
     model = RobotModel(name, links, joints, warnings=warnings)
+    # Before the SRDL is written: its size, and the reasoner's work, grow with the chain.
+    check_chain_cost(model_chain_edges(model), limits)
     namespace = base_iri or default_base_iri(name)
     assign_iris(model, namespace)
     model.srdl = srdl_triples(model, namespace)
