@@ -90,7 +90,7 @@ def test_the_depth_pass_resolves_no_entity():
 # -- links, joints, triples, the chain, before reasoning ----------------------------------
 
 def test_a_500_link_chain_is_refused_before_reasoning():
-    model = read_urdf(chain_urdf(500), limits=limits(max_chain_depth=10**6))
+    model = read_urdf(chain_urdf(500), limits=limits(max_chain_depth=10**6, max_chain_closure=10**9))
     with pytest.raises(PayloadTooLarge) as refused:
         closure(model.srdl)
     assert refused.value.code == "chain_too_deep"
@@ -98,6 +98,13 @@ def test_a_500_link_chain_is_refused_before_reasoning():
     with pytest.raises(PayloadTooLarge) as refused:
         closure(model.srdl, limits=limits(max_chain_depth=1000))
     assert refused.value.code == "chain_closure_too_large"
+
+
+def test_a_urdfs_chain_is_measured_before_its_srdl_is_written():
+    with pytest.raises(PayloadTooLarge) as refused:
+        read_urdf(chain_urdf(500))
+    assert refused.value.code == "chain_too_deep"
+    assert "499 joints deep" in refused.value.message
 
 
 def test_the_chain_is_measured_on_the_edges_not_the_model():
