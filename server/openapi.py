@@ -27,7 +27,7 @@ def _multipart(properties: dict, required: list[str]) -> dict:
 
 _FILE = {"type": "string", "format": "binary"}
 _WRITE_ERRORS = {"400": _ERROR, "401": _ERROR, "403": _ERROR, "404": _ERROR, "409": _ERROR,
-                 "413": _ERROR, "415": _ERROR}
+                 "413": _ERROR, "415": _ERROR, "503": _ERROR}
 
 
 _SPARQL_RESULTS = {media: {"schema": {"type": "string"}} for media in (
@@ -132,7 +132,7 @@ def openapi_document() -> dict:
                     }}}}},
                 "responses": {"200": {"description": "The maps", "content": _JSON_OBJECT},
                               "400": _ERROR, "401": _ERROR, "403": _ERROR, "404": _ERROR,
-                              "409": _ERROR, "415": _ERROR, "503": _ERROR}}},
+                              "409": _ERROR, "413": _ERROR, "415": _ERROR, "503": _ERROR}}},
             "/api/maps/{map_id}": {"get": {
                 "summary": "One map's metadata (JSON, or its graph as Turtle)",
                 "parameters": [_path_uid("map_id")],
