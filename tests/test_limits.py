@@ -213,6 +213,22 @@ def test_the_child_is_killed_at_the_memory_limit(runner):
     assert refused.value.code == "memory_limit"
 
 
+def test_a_busy_runner_refuses_with_retry_after():
+    import threading
+
+    from kb.errors import ServiceBusy
+
+    single = BoundedRunner(time_limit=1.0, memory_limit_mib=0, concurrency=1, what="the test work")
+    first = threading.Thread(target=lambda: pytest.raises(PayloadTooLarge, single.run, time.sleep, 5))
+    first.start()
+    time.sleep(0.2)
+    with pytest.raises(ServiceBusy) as busy:
+        single.run(os.getpid)
+    first.join()
+    assert busy.value.status == 503 and busy.value.retry_after == 1.0
+    assert single.run(os.getpid) != os.getpid()  # free again
+
+
 _ORPHAN = """
 import sys, time
 from kb.bounded import BoundedRunner
