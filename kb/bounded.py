@@ -54,9 +54,9 @@ class BoundedRunner:
     """Runs functions in child processes, at most ``concurrency`` at a time, each killed
     past ``time_limit`` seconds or ``memory_limit_mib`` MiB of its own memory (0: no limit).
 
-    ``what`` names the work in refusals ("reading the description"); ``settings_names``
-    names the settings of the two limits, so a refusal says which one to raise.
-    Thread-safe.
+    ``what`` names the work in refusals ("reading the description"); ``time_setting`` and
+    ``memory_setting`` name the settings of the two limits, so that a refusal says which one
+    to raise. Thread-safe.
     """
 
     def __init__(self, *, time_limit: float, memory_limit_mib: int, concurrency: int,
@@ -70,9 +70,7 @@ class BoundedRunner:
         self.time_setting = time_setting
         self.memory_setting = memory_setting
         self._slots = threading.BoundedSemaphore(concurrency)
-        self._running: set[multiprocessing.process.BaseProcess] = set()
         self._lock = threading.Lock()
-        self._closed = False
         self.killed = 0  #: children ended at a limit (for tests and figures)
 
     def run(self, function: Callable[..., T], *args: Any) -> T:
@@ -107,24 +105,12 @@ class BoundedRunner:
         threading.Thread(target=multiprocessing.forkserver.ensure_running, name="forkserver start",
                          daemon=True).start()
 
-    def close(self) -> None:
-        """Kill every running child; later :meth:`run` calls fail."""
-        with self._lock:
-            self._closed = True
-            running = list(self._running)
-        for process in running:
-            _kill(process)
-
     def _run(self, function: Callable[..., T], args: tuple) -> T:
         context = _context()
         receiver, sender = context.Pipe(duplex=False)
         process = context.Process(target=_child, args=(function, args, sender, os.getpid()),
                                   name=f"bounded {getattr(function, '__name__', 'work')}", daemon=True)
-        with self._lock:
-            if self._closed:
-                raise RoboEarthError("the knowledge base is closed", code="closed")
-            process.start()
-            self._running.add(process)
+        process.start()
         sender.close()  # the child holds the only writing end: EOF if it dies
         deadline = time.monotonic() + self.time_limit
         try:
@@ -154,8 +140,6 @@ class BoundedRunner:
             process.join(5)
             if process.is_alive():
                 _kill(process)
-            with self._lock:
-                self._running.discard(process)
             process.close()
         if status == "error":
             raise value

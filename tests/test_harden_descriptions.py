@@ -143,16 +143,28 @@ def test_the_pr2_registers_with_the_same_laser_and_box(server):
 
 # -- past the caps, the child is killed and the server never stops answering -------------
 
-@pytest.fixture
-def uncapped(tmp_path):
-    token, download = seed_demo_data(tmp_path / "data")
-    environment = {"ROBOEARTH_DESCRIPTION_MAX_CHAIN_DEPTH": "100000",
-                   "ROBOEARTH_DESCRIPTION_MAX_CHAIN_CLOSURE": "100000000",
-                   "ROBOEARTH_DESCRIPTION_TIME_LIMIT": str(TIME_LIMIT),
-                   "ROBOEARTH_DESCRIPTION_MEMORY_LIMIT": "400"}
-    with running_server(tmp_path / "data", tmp_path / "serve.log", environment=environment) as live:
+UNCAPPED = {"ROBOEARTH_DESCRIPTION_MAX_CHAIN_DEPTH": "100000",
+            "ROBOEARTH_DESCRIPTION_MAX_CHAIN_CLOSURE": "100000000",
+            "ROBOEARTH_DESCRIPTION_TIME_LIMIT": str(TIME_LIMIT),
+            "ROBOEARTH_DESCRIPTION_MEMORY_LIMIT": "400"}
+
+
+def _uncapped_server(root: Path):
+    token, download = seed_demo_data(root / "data")
+    with running_server(root / "data", root / "serve.log", environment=UNCAPPED) as live:
         live.token, live.download = token, download
         yield live
+
+
+@pytest.fixture(scope="module")
+def uncapped(tmp_path_factory):
+    yield from _uncapped_server(tmp_path_factory.mktemp("uncapped"))
+
+
+@pytest.fixture
+def doomed(tmp_path):
+    """A server of its own, for a test that kills it."""
+    yield from _uncapped_server(tmp_path)
 
 
 def _work_children(server) -> list[int]:
@@ -215,16 +227,16 @@ def test_the_work_stops_when_the_client_has_gone(uncapped):
     assert _request(uncapped.url + "/healthz")[0] == 200
 
 
-def test_the_child_dies_with_a_killed_server(uncapped):
-    work = threading.Thread(target=lambda: _upload_robot_quietly(uncapped))
+def test_the_child_dies_with_a_killed_server(doomed):
+    work = threading.Thread(target=lambda: _upload_robot_quietly(doomed))
     work.start()
     deadline = time.monotonic() + 10
-    while not _work_children(uncapped) and time.monotonic() < deadline:
+    while not _work_children(doomed) and time.monotonic() < deadline:
         time.sleep(0.02)
-    working = _work_children(uncapped) + [pid for pid in descendants(uncapped.pid)]
-    assert _work_children(uncapped)
-    uncapped.process.send_signal(signal.SIGKILL)  # as the OOM killer would
-    uncapped.process.wait()
+    assert _work_children(doomed), "the upload never reached a child process"
+    working = _work_children(doomed) + descendants(doomed.pid)  # and the forkserver
+    doomed.process.send_signal(signal.SIGKILL)  # as the OOM killer would
+    doomed.process.wait()
     deadline = time.monotonic() + 10
     while any(alive(pid) for pid in working) and time.monotonic() < deadline:
         time.sleep(0.05)

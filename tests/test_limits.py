@@ -186,8 +186,7 @@ def test_srdl_matrix_entries_beyond_1_km_are_refused():
 
 @pytest.fixture(scope="module")
 def runner():
-    return BoundedRunner(time_limit=2.0, memory_limit_mib=200, concurrency=2, what="the test work",
-                         time_setting="setting T", memory_setting="setting M")
+    return BoundedRunner(time_limit=60.0, memory_limit_mib=500, concurrency=2, what="the test work")
 
 
 def test_the_child_answers_and_raises_as_the_function_does(runner):
@@ -199,17 +198,20 @@ def test_the_child_answers_and_raises_as_the_function_does(runner):
     assert raised.value.code == "not_found"
 
 
-def test_the_child_is_killed_at_the_time_limit(runner):
-    killed = runner.killed
-    with pytest.raises(PayloadTooLarge, match=r"time limit of 2 s \(setting T\)") as refused:
-        runner.run(time.sleep, 30)
+def test_the_child_is_killed_at_the_time_limit():
+    hasty = BoundedRunner(time_limit=1.0, memory_limit_mib=0, concurrency=1, what="the test work",
+                          time_setting="setting T")
+    with pytest.raises(PayloadTooLarge, match=r"time limit of 1 s \(setting T\)") as refused:
+        hasty.run(time.sleep, 60)
     assert refused.value.code == "time_limit" and refused.value.status == 413
-    assert runner.killed == killed + 1
+    assert hasty.killed == 1
 
 
-def test_the_child_is_killed_at_the_memory_limit(runner):
+def test_the_child_is_killed_at_the_memory_limit():
+    patient = BoundedRunner(time_limit=120, memory_limit_mib=200, concurrency=1, what="the test work",
+                            memory_setting="setting M")
     with pytest.raises(PayloadTooLarge, match=r"memory limit of 200 MiB \(setting M\)") as refused:
-        runner.run(_hold_memory, 600)
+        patient.run(_hold_memory, 600)
     assert refused.value.code == "memory_limit"
 
 
@@ -219,13 +221,18 @@ def test_a_busy_runner_refuses_with_retry_after():
     from kb.errors import ServiceBusy
 
     single = BoundedRunner(time_limit=1.0, memory_limit_mib=0, concurrency=1, what="the test work")
-    first = threading.Thread(target=lambda: pytest.raises(PayloadTooLarge, single.run, time.sleep, 5))
-    first.start()
-    time.sleep(0.2)
+    started, release = threading.Event(), threading.Event()
+    # The one slot held as a job would hold it, for as long as the test says.
+    holder = threading.Thread(target=lambda: (single._slots.acquire(), started.set(), release.wait(),
+                                              single._slots.release()))
+    holder.start()
+    started.wait()
     with pytest.raises(ServiceBusy) as busy:
         single.run(os.getpid)
-    first.join()
+    release.set()
+    holder.join()
     assert busy.value.status == 503 and busy.value.retry_after == 1.0
+    assert "1 children were busy with the test work for 1 s" in busy.value.message
     assert single.run(os.getpid) != os.getpid()  # free again
 
 
@@ -285,8 +292,6 @@ def _raise_not_found(message: str) -> None:
 
 
 def _hold_memory(mib: int) -> int:
-    held = bytearray(mib * 2**20)
-    for offset in range(0, len(held), 4096):
-        held[offset] = 1
-    time.sleep(10)
+    held = bytearray(b"\x01" * (mib * 2**20))  # written, so resident
+    time.sleep(120)
     return len(held)

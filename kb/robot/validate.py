@@ -42,8 +42,10 @@ SPARQL queries over an in-memory :class:`~kb.store.OxigraphStore`, the reasoner,
 numpy; Python only makes one filtering pass to hand pyshacl and the reasoner the triples
 they need, and loops over findings, joints or matrices, never over triples.
 
-Untrusted input: the same readers as uploads (no DTD entity but plain internal ones, no
-external reference, the upload size limit); nothing but an unreadable file raises.
+Untrusted input: the same readers and limits as uploads (no DTD entity but plain internal
+ones, no external reference, the upload size limit, the nesting, triple, link, joint and
+chain limits of :mod:`kb.robot.limits`, the chain's checked before any check whose cost grows
+with it); nothing but an unreadable file or a limit raises.
 """
 
 from __future__ import annotations
