@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.settings import Settings  # noqa: E402
-from tests.live_server import descendants, free_port, rss_mib, running_server, wait_until_up  # noqa: E402
+from tests.live_server import descendants, free_port, query_workers, rss_mib, running_server, wait_until_up  # noqa: E402
 from tests.sparql_data import seed  # noqa: E402
 
 MAPS = 10_000
@@ -156,7 +156,7 @@ def runaway(data: Path) -> None:
             get(short)
         time.sleep(1.5)  # every worker has finished starting
         (app,) = _children(ours.pid)  # gunicorn's worker, which holds the knowledge base
-        memory_before = rss_mib(app), sum(rss_mib(pid) for pid in _children(app))
+        memory_before = rss_mib(app), sum(rss_mib(pid) for pid in query_workers(app))
         outcome = {}
         thread = threading.Thread(target=lambda: outcome.update(
             zip(("status", "elapsed"), get("/sparql?query=" + urllib.parse.quote(RUNAWAY)))))
@@ -169,7 +169,7 @@ def runaway(data: Path) -> None:
             time.sleep(0.02)
         thread.join()
         time.sleep(1.5)  # the replacement worker has started
-        memory_after = rss_mib(app), sum(rss_mib(pid) for pid in _children(app))
+        memory_after = rss_mib(app), sum(rss_mib(pid) for pid in query_workers(app))
     print(f"runaway query: answered {outcome['status']} after {outcome['elapsed']:.2f} s "
           f"(time limit {limit:g} s)")
     for name, values in during.items():

@@ -109,6 +109,26 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
+def command_line(pid: int) -> bytes:
+    """The process's command line, its arguments joined by NUL (empty once it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def query_workers(pid: int) -> list[int]:
+    """The SPARQL query workers below ``pid`` (not the forkserver of description work, nor
+    multiprocessing's resource tracker)."""
+    return [child for child in descendants(pid) if b"kb.sparql.workers" in command_line(child)]
+
+
+def description_children(pid: int) -> list[int]:
+    """The children of the forkserver below ``pid``: the processes reading descriptions."""
+    return [child for forkserver in descendants(pid) if b"forkserver" in command_line(forkserver)
+            for child in descendants(forkserver)]
+
+
 def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]

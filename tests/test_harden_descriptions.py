@@ -23,7 +23,7 @@ import pytest
 from kb.robot.description import read_robot_description, robot_info
 from kb.service.demo import DEMO_ENVIRONMENT
 from tests.conftest import shared_file
-from tests.live_server import alive, descendants, rss_mib, running_server, seed_demo_data
+from tests.live_server import alive, descendants, description_children, rss_mib, running_server, seed_demo_data
 from tests.robot_fixtures import chain_urdf, nested_rdfxml, star_urdf
 from tests.service_client import multipart
 
@@ -168,16 +168,7 @@ def doomed(tmp_path):
 
 
 def _work_children(server) -> list[int]:
-    """The children of the server's forkserver: the processes doing description work."""
-    forkservers = [pid for pid in descendants(server.pid) if b"forkserver" in _command(pid)]
-    return [pid for forkserver in forkservers for pid in descendants(forkserver)]
-
-
-def _command(pid: int) -> bytes:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return b""
+    return description_children(server.pid)
 
 
 def test_past_the_caps_the_chain_is_stopped_in_its_child_and_the_server_answers(uncapped):

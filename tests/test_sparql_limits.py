@@ -25,7 +25,7 @@ from kb.sparql.workers import QueryJob, QueryWorkerPool
 from kb.sparql.results import negotiate
 from kb.service.requests import MapRequest, map_service
 from kb.settings import Settings
-from tests.live_server import alive, descendants, rss_mib, running_server
+from tests.live_server import alive, descendants, query_workers, rss_mib, running_server
 
 TIME_LIMIT = 2.0
 RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
@@ -91,7 +91,7 @@ def _parent(pid: int) -> int:
 
 
 def _query_workers(server) -> list[int]:
-    return [pid for pid in descendants(server.pid) if _parent(pid) != server.pid]
+    return query_workers(server.pid)
 
 
 def _warm(server) -> None:
