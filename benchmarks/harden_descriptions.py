@@ -11,14 +11,17 @@ Against gunicorn (one process, 8 threads, as README says production runs) on loo
   memory of the server process (gunicorn's worker: the children are not in it) over the
   whole run, the hostile cases included;
 - registering KnowRob's PR2.owl over HTTP (POST /api/robots, median of 5), against the
-  same reading and reasoning done in the calling process (the peer, what main did).
+  same reading and reasoning done in the calling process, and (``--peer-tree DIR``) against
+  the same registration on a server running another tree's code (main's, before this work).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -32,7 +35,8 @@ sys.path.insert(0, str(REPOSITORY))
 
 from kb.robot.description import read_robot_description, robot_info  # noqa: E402
 from kb.robot.reasoning import closure  # noqa: E402
-from tests.live_server import descendants, rss_mib, running_server, seed_demo_data  # noqa: E402
+from tests.live_server import (LiveServer, descendants, free_port, rss_mib, running_server,  # noqa: E402
+                               seed_demo_data, wait_until_up)
 from tests.robot_fixtures import chain_urdf, nested_rdfxml  # noqa: E402
 from tests.service_client import multipart  # noqa: E402
 
@@ -147,6 +151,10 @@ def pr2_in_process() -> float:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--peer-tree", help="also register the PR2 on a server running this tree's code "
+                                            "(e.g. /work/main), as the peer")
+    arguments = parser.parse_args()
     pr2 = (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes()
     chain = chain_urdf(500)
     deep = nested_rdfxml(100_000)
@@ -167,8 +175,10 @@ def main() -> None:
                 refused.append(time.perf_counter() - started)
                 assert status == 413, answer
             code = answer["error"]["code"]
-            with Hostile(server, token, [(chain, "chain.urdf"), (deep, "deep.owl")], clients=4) as hostile:
+            with Peak(server) as hostile_memory, \
+                    Hostile(server, token, [(chain, "chain.urdf"), (deep, "deep.owl")], clients=4) as hostile:
                 during_refusals = latencies(server, download)
+            hostile_peaks = [hostile_memory.peak]
             refusals = sorted(set(hostile.outcomes))
             registrations = []
             for run in range(RUNS):
@@ -187,8 +197,9 @@ def main() -> None:
             status, answer = upload(server, token, "chain", chain, "chain.urdf")
             stopped = time.perf_counter() - started
             stopped_code = answer["error"]["code"]
-            with Hostile(server, token, [(chain, "chain.urdf")], clients=2) as hostile:
+            with Peak(server) as hostile_memory, Hostile(server, token, [(chain, "chain.urdf")], clients=2) as hostile:
                 during_reasoning = latencies(server, download)
+            hostile_peaks.append(hostile_memory.peak)
             reasoned = sorted(set(hostile.outcomes))
         peaks.append(memory.peak)
 
@@ -204,14 +215,51 @@ def main() -> None:
     print(f"  outcomes of the hostile uploads: refused {refusals}; reasoned {reasoned}")
     print(f"500-link chain URDF: refused ({code}) in {statistics.median(refused) * 1000:.1f} ms (median of {RUNS}); "
           f"with the chain caps lifted, stopped in its child ({stopped_code}) after {stopped:.2f} s")
-    print(f"server process (gunicorn worker) resident memory: {idle_rss:.0f} MiB idle, {after_rss:.0f} MiB after "
-          f"everything (5 PR2s stored); peak {max(peaks):.0f} MiB over the whole run, hostile uploads included "
-          "(goal < 300 MB)")
+    print(f"server process (gunicorn worker) resident memory: {idle_rss:.0f} MiB idle; peak {max(hostile_peaks):.0f} "
+          f"MiB while the hostile uploads ran (goal < 300 MB); {after_rss:.0f} MiB after 5 PR2s were stored too; "
+          f"peak {max(peaks):.0f} MiB over the whole run")
     in_process = pr2_in_process()
     over_http = statistics.median(registrations)
     print(f"PR2.owl registration over HTTP, read and reasoned in a child: {over_http:.3f} s (median of {RUNS}; "
-          f"goal < 1 s); the reading and reasoning in the calling process: {in_process:.3f} s "
-          f"(ratio {over_http / in_process:.2f}); laser {laser} m, box {box}")
+          f"goal < 1 s); laser {laser} m, box {box}")
+    print(f"  the reading and reasoning alone, in the calling process: {in_process:.3f} s "
+          f"(the registration takes {over_http / in_process:.2f} times as long: the store's write and the answer)")
+    if arguments.peer_tree:
+        peer_http = pr2_over_http(arguments.peer_tree)
+        print(f"  the same registration over HTTP served by the code of {arguments.peer_tree}: {peer_http:.3f} s "
+              f"(ratio {over_http / peer_http:.2f})")
+
+
+def pr2_over_http(tree: str) -> float:
+    """PR2.owl registration over HTTP by a gunicorn serving another tree's code (main's, say)."""
+    pr2 = (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes()
+    root = str(Path(tree).resolve())
+    with tempfile.TemporaryDirectory() as folder:
+        token, _ = seed_demo_data(Path(folder) / "data")
+        port = free_port()
+        # Run from that tree (``-m`` puts the working directory first on sys.path), writing
+        # nothing into it.
+        environment = {**os.environ, "PYTHONPATH": root, "PYTHONDONTWRITEBYTECODE": "1",
+                       "NUMBA_CACHE_DIR": str(Path(folder) / "numba"), "ROBOEARTH_DATA": str(Path(folder) / "data")}
+        with (Path(folder) / "peer.log").open("wb") as log:
+            process = subprocess.Popen([sys.executable, "-m", "gunicorn", "--workers", "1", "--threads", "8",
+                                        "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
+                                        "server:create_app()"], cwd=root, env=environment, stdout=log,
+                                       stderr=subprocess.STDOUT)
+            try:
+                server = LiveServer(f"http://127.0.0.1:{port}", process)
+                wait_until_up(server.url + "/healthz", process)
+                time.sleep(2)  # as long as our server had to start its forkserver
+                times = []
+                for run in range(RUNS):
+                    started = time.perf_counter()
+                    status, answer = upload(server, token, f"pr2-{run}", pr2, "PR2.owl")
+                    times.append(time.perf_counter() - started)
+                    assert status == 201, answer
+            finally:
+                process.terminate()
+                process.wait(timeout=30)
+    return statistics.median(times)
 
 
 if __name__ == "__main__":
