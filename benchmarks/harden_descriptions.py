@@ -155,7 +155,6 @@ def main() -> None:
     parser.add_argument("--peer-tree", help="also register the PR2 on a server running this tree's code "
                                             "(e.g. /work/main), as the peer")
     arguments = parser.parse_args()
-    pr2 = (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes()
     chain = chain_urdf(500)
     deep = nested_rdfxml(100_000)
     print(f"hostile inputs: 500-link chain URDF {len(chain) / 1024:.0f} KB, "
@@ -180,12 +179,7 @@ def main() -> None:
                 during_refusals = latencies(server, download)
             hostile_peaks = [hostile_memory.peak]
             refusals = sorted(set(hostile.outcomes))
-            registrations = []
-            for run in range(RUNS):
-                started = time.perf_counter()
-                status, answer = upload(server, token, f"pr2-{run}", pr2, "PR2.owl")
-                registrations.append(time.perf_counter() - started)
-                assert status == 201, answer
+            registrations, answer = register_pr2s(server, token)
             laser, box = answer["laser"]["height"], answer["bounding_box"]
             after_rss = rss_mib(memory.app)
         peaks.append(memory.peak)
@@ -230,9 +224,20 @@ def main() -> None:
               f"(ratio {over_http / peer_http:.2f})")
 
 
+def register_pr2s(server, token: str) -> tuple[list[float], dict]:
+    """Seconds of RUNS registrations of PR2.owl over HTTP, and the last answer."""
+    pr2 = (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes()
+    times = []
+    for run in range(RUNS):
+        started = time.perf_counter()
+        status, answer = upload(server, token, f"pr2-{run}", pr2, "PR2.owl")
+        times.append(time.perf_counter() - started)
+        assert status == 201, answer
+    return times, answer
+
+
 def pr2_over_http(tree: str) -> float:
     """PR2.owl registration over HTTP by a gunicorn serving another tree's code (main's, say)."""
-    pr2 = (SHARED / "srdl/knowrob_indigo/PR2.owl").read_bytes()
     root = str(Path(tree).resolve())
     with tempfile.TemporaryDirectory() as folder:
         token, _ = seed_demo_data(Path(folder) / "data")
@@ -250,12 +255,7 @@ def pr2_over_http(tree: str) -> float:
                 server = LiveServer(f"http://127.0.0.1:{port}", process)
                 wait_until_up(server.url + "/healthz", process)
                 time.sleep(2)  # as long as our server had to start its forkserver
-                times = []
-                for run in range(RUNS):
-                    started = time.perf_counter()
-                    status, answer = upload(server, token, f"pr2-{run}", pr2, "PR2.owl")
-                    times.append(time.perf_counter() - started)
-                    assert status == 201, answer
+                times, _ = register_pr2s(server, token)
             finally:
                 process.terminate()
                 process.wait(timeout=30)
