@@ -125,6 +125,12 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("description_workers", 2,
             "Uploaded descriptions read and reasoned over at the same time, each in a child "
             "process; further uploads wait up to the time limit, then get 503.", _positive_int),
+    Setting("scan_max_points", 10_000_000,
+            "Most points one scan upload (all its files) or build-octomap run may insert.",
+            _positive_int),
+    Setting("scan_max_voxels", 30_000_000,
+            "Most voxels inserting scans may change (about 24 bytes of memory each).",
+            _positive_int),
     Setting("occupancy_threshold", 0.5,
             "Occupancy probability at or above which an OctoMap leaf is occupied "
             "(octomap's isNodeOccupied uses 0.5).", _probability),
