@@ -138,3 +138,10 @@ class CorruptData(RoboEarthError):
 
     status = 500
     code = "corrupt_data"
+
+
+class StoreUnavailable(RoboEarthError):
+    """The store failed or cannot be opened: the service's fault, not the caller's (503)."""
+
+    status = 503
+    code = "store_unavailable"

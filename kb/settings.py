@@ -58,6 +58,13 @@ def _probability(text: str) -> float:
     return value
 
 
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"expected a fraction in (0, 1], got {text!r}")
+    return value
+
+
 def _non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0 or value == float("inf"):
@@ -97,8 +104,17 @@ SETTINGS: tuple[Setting, ...] = (
             "killed and replaced when a query passes the time limit; 0 runs queries in the "
             "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
     Setting("query_memory_limit", 1024,
-            "MiB of memory a query worker may hold before its query is stopped (checked every "
-            "0.1 s); 0 for no limit.", _non_negative_int),
+            "MiB by which one query may grow its worker's resident memory (over what the "
+            "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "
+            "limit.", _non_negative_int),
+    Setting("query_queue", 2,
+            "Public SPARQL queries that may wait for a busy query worker; one more is refused "
+            "at once with 503 and Retry-After. Each waiting query holds a server thread: keep "
+            "query_workers + query_queue below the server's threads (gunicorn --threads), so "
+            "that health checks, downloads and pages always find one.", _non_negative_int),
+    Setting("query_client_share", 0.5,
+            "Fraction of the query workers, and of the queue's places, that one client (a "
+            "write token, else an address) may hold at once (at least one of each).", _share),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("description_max_xml_depth", 64,
@@ -131,6 +147,15 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("scan_max_voxels", 30_000_000,
             "Most voxels inserting scans may change (about 24 bytes of memory each).",
             _positive_int),
+    Setting("package_max_files", 10_000,
+            "Most entries an uploaded description package ZIP may hold.", _positive_int),
+    Setting("package_max_bytes", 256 * 1024 * 1024,
+            "Most bytes an uploaded description package ZIP may inflate to, all entries together.",
+            _positive_int),
+    Setting("package_max_ratio", 100.0,
+            "Most times an uploaded description package ZIP (or one of its entries over 1 MiB) may "
+            "inflate its compressed size: ZIP bombs are refused before they are inflated.",
+            _positive_float),
     Setting("occupancy_threshold", 0.5,
             "Occupancy probability at or above which an OctoMap leaf is occupied "
             "(octomap's isNodeOccupied uses 0.5).", _probability),

@@ -212,7 +212,10 @@ def validate():
             error, status = "choose a file to validate", 400
         else:
             try:
-                report = validate_upload(current_kb(), upload.read(), upload.filename).to_json()
+                from server.api import description_fields
+
+                report = validate_upload(current_kb(), upload.read(), upload.filename,
+                                         **description_fields()).to_json()
             except RoboEarthError as failure:
                 # The page says why, with the status the API would answer (413 at a limit).
                 error, status = failure.message, failure.status

@@ -134,15 +134,15 @@ def test_links_joints_and_triples_of_an_srdl_are_counted():
     data, model = urdf_to_srdl(chain_urdf(20))
     srdl = read_robot_description(data).srdl
     with pytest.raises(PayloadTooLarge) as refused:
-        read_robot_description(data, limits=limits(max_links=10))
+        read_robot_description(data, description_limits=limits(max_links=10))
     assert refused.value.code == "too_many_links"
     with pytest.raises(PayloadTooLarge) as refused:
-        read_robot_description(data, limits=limits(max_joints=10))
+        read_robot_description(data, description_limits=limits(max_joints=10))
     assert refused.value.code == "too_many_joints"
     with pytest.raises(PayloadTooLarge) as refused:
-        read_robot_description(data, limits=limits(max_triples=len(srdl) - 1))
+        read_robot_description(data, description_limits=limits(max_triples=len(srdl) - 1))
     assert refused.value.code == "too_many_triples"
-    assert len(read_robot_description(data, limits=limits(max_triples=len(srdl))).links) == 20
+    assert len(read_robot_description(data, description_limits=limits(max_triples=len(srdl))).links) == 20
 
 
 def test_the_validator_is_bounded_too():

@@ -21,7 +21,7 @@ from kb.errors import CorruptData, NotFound
 #: checked before :meth:`BlobStore.open` returns; a larger one streams in chunks of it.
 CHUNK_BYTES = 1024 * 1024
 
-_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_SHA256 = re.compile(r"[0-9a-f]{64}")  # fullmatch only: "$" also matches before a final "\n"
 
 
 def sha256_hex(data: bytes) -> str:
@@ -37,7 +37,7 @@ def blob_key(digest: str) -> str:
     NotFound
         ``digest`` is not a lower-case hex sha256 (so no name ever leaves the store's root).
     """
-    if not isinstance(digest, str) or not _SHA256.match(digest):
+    if not isinstance(digest, str) or not _SHA256.fullmatch(digest):
         raise NotFound(f"not a sha256 name: {str(digest)[:80]!r}")
     return f"{digest[:2]}/{digest}"
 
@@ -46,7 +46,7 @@ def digest_of_key(key: str) -> str | None:
     """The digest a relative name ``ab/abcdef…`` stands for, or ``None`` if it is not one
     (a temporary file, anything else kept beside the blobs)."""
     folder, _, name = key.rpartition("/")
-    return name if _SHA256.match(name) and folder == name[:2] else None
+    return name if _SHA256.fullmatch(name) and folder == name[:2] else None
 
 
 class BlobReader:

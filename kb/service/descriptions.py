@@ -11,6 +11,7 @@ only waits on a pipe. What comes back is plain data the caller then stores.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -20,6 +21,7 @@ from kb.robot.description import RobotInfo, description_format, document_base_ir
     read_robot_description, robot_info
 from kb.robot.limits import DescriptionLimits
 from kb.robot.model import RobotModel
+from kb.robot.packages import PackageLimits
 from kb.robot.reasoning import closure
 from kb.robot.srdl import parse_srdl
 from kb.errors import BadInput
@@ -61,8 +63,13 @@ class ReasonedRobot:
 
 
 def reason_robot(knowledge_base: KnowledgeBase, data: bytes, filename: str | None = None, *,
-                 laser: str | None = None) -> ReasonedRobot:
-    """Read a robot description, derive its laser and box, reason over it, in a bounded child.
+                 laser: str | None = None, top_file: str | None = None,
+                 xacro_arguments: Mapping[str, str] | None = None,
+                 same_layer: Callable[[float, float], bool] | None = None) -> ReasonedRobot:
+    """Read a robot description (a package ZIP unpacked and a xacro expanded, capped by the
+    ``package_max_*`` settings), derive its laser and box, reason over it, in a bounded child.
+
+    ``same_layer`` must be picklable (:meth:`kb.service.requests.MapService.same_layer`'s is).
 
     Raises
     ------
@@ -77,7 +84,8 @@ def reason_robot(knowledge_base: KnowledgeBase, data: bytes, filename: str | Non
     settings = knowledge_base.settings
     return knowledge_base.component(description_runner).run(
         _reason_robot, data, filename, laser, settings.base_iri, settings.max_upload_bytes,
-        description_limits(knowledge_base))
+        description_limits(knowledge_base), _ReadingOptions(top_file, dict(xacro_arguments or {}), same_layer,
+                                                            PackageLimits.from_settings(settings)))
 
 
 def read_rdf_description(knowledge_base: KnowledgeBase, data: bytes, name: str | None) -> list[Triple]:
@@ -98,23 +106,39 @@ def read_rdf_description(knowledge_base: KnowledgeBase, data: bytes, name: str |
         description_limits(knowledge_base))
 
 
-def validate_upload(knowledge_base: KnowledgeBase, data: bytes, filename: str | None) -> Report:
-    """:func:`kb.robot.validate.validate_description` of an upload, within the limits, in a bounded child."""
+def validate_upload(knowledge_base: KnowledgeBase, data: bytes, filename: str | None, *,
+                    top_file: str | None = None, xacro_arguments: Mapping[str, str] | None = None) -> Report:
+    """:func:`kb.robot.validate.validate_description` of an upload (a package's ``top_file``,
+    a xacro's arguments), within the limits, in a bounded child."""
+    settings = knowledge_base.settings
     return knowledge_base.component(description_runner).run(
-        _validate, data, filename, knowledge_base.settings.max_upload_bytes,
-        description_limits(knowledge_base))
+        _validate, data, filename, settings.max_upload_bytes, description_limits(knowledge_base),
+        _ReadingOptions(top_file, dict(xacro_arguments or {}), None, PackageLimits.from_settings(settings)))
 
 
 # -- the work done in the child ---------------------------------------------------------
 
+@dataclass(frozen=True)
+class _ReadingOptions:
+    """How a robot upload is read beyond its bytes (a package's top file, xacro arguments,
+    the voxel-layer rule of an environment, the package caps)."""
+
+    top_file: str | None
+    xacro_arguments: dict
+    same_layer: Callable[[float, float], bool] | None
+    package_limits: PackageLimits
+
+
 def _reason_robot(data: bytes, filename: str | None, laser: str | None, base_iri: str,
-                  max_bytes: int, limits: DescriptionLimits) -> ReasonedRobot:
-    model = read_robot_description(data, filename, max_bytes=max_bytes, limits=limits)
+                  max_bytes: int, limits: DescriptionLimits, options: _ReadingOptions) -> ReasonedRobot:
+    model = read_robot_description(data, filename, max_bytes=max_bytes, top_file=options.top_file,
+                                   xacro_arguments=options.xacro_arguments, limits=options.package_limits,
+                                   description_limits=limits)
     model.srdl, dropped = without_claims_on(model.srdl, base_iri)
     if dropped:
         model.warnings.append(f"{dropped} triple(s) about the service's own IRIs ({base_iri}...) "
                               "were left out of the description")
-    info = robot_info(model, laser=laser)
+    info = robot_info(model, laser=laser, same_layer=options.same_layer)
     return ReasonedRobot(model, info, closure(model.srdl, limits=limits))
 
 
@@ -131,7 +155,10 @@ def _read_rdf(data: bytes, name: str | None, base_iri: str, max_bytes: int,
     return kept
 
 
-def _validate(data: bytes, filename: str | None, max_bytes: int, limits: DescriptionLimits) -> Report:
+def _validate(data: bytes, filename: str | None, max_bytes: int, limits: DescriptionLimits,
+              options: _ReadingOptions) -> Report:
     from kb.robot.validate import validate_description  # pyshacl: imported where it is used
 
-    return validate_description(data, filename, max_bytes=max_bytes, limits=limits)
+    return validate_description(data, filename, max_bytes=max_bytes, top_file=options.top_file,
+                                xacro_arguments=options.xacro_arguments, limits=options.package_limits,
+                                description_limits=limits)
