@@ -33,7 +33,7 @@ from kb.knowledge import KnowledgeBase
 from kb.service.demo import DEMO_ROBOT, seed_demo
 from kb.settings import Settings
 from tests.conftest import REPOSITORY
-from tests.live_server import alive, descendants, running_server
+from tests.live_server import alive, descendants, query_workers, running_server
 
 _HUNDRED = " ".join(str(n) for n in range(100))
 #: A count over 10^10 rows of VALUES: runs for hours, needs no data.
@@ -107,7 +107,7 @@ def test_no_service_call_reaches_a_listener(demo_data, listener, tmp_path):
         assert _no_connection(listener), "a SERVICE call reached the listener"
         # The workers that ran them (alive after the request threads that started them
         # ended) live in a network namespace of their own, where the kernel allows one.
-        workers = descendants(server.pid)
+        workers = query_workers(server.pid)  # not the forkserver of description work
         assert workers and all(alive(pid) for pid in workers)
         if _why_no_isolation() is None:
             server_net = os.stat(f"/proc/{server.pid}/ns/net").st_ino
