@@ -9,6 +9,7 @@ from rdflib.namespace import RDFS
 from kb.service.environments import environment_record, list_environments
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.mapping.grid import difference_png, read_map_server
+from kb.service.descriptions import validate_upload
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, robot_record
 from kb.service.requests import MapRequest, map_service
@@ -204,23 +205,18 @@ def _cell(term) -> dict:
 
 @ui.route("/validate", methods=["GET", "POST"])
 def validate():
-    report, error = None, None
+    report, error, status = None, None, 200
     if request.method == "POST":
-        from kb.robot.validate import validate_description
-
         upload = request.files.get("description")
         if upload is None or not upload.filename:
-            error = "choose a file to validate"
+            error, status = "choose a file to validate", 400
         else:
             try:
-                from kb.robot.packages import PackageLimits
                 from server.api import description_fields
 
-                settings = current_kb().settings
-                report = validate_description(upload.read(), upload.filename,
-                                              max_bytes=settings.max_upload_bytes,
-                                              limits=PackageLimits.from_settings(settings),
-                                              **description_fields()).to_json()
+                report = validate_upload(current_kb(), upload.read(), upload.filename,
+                                         **description_fields()).to_json()
             except RoboEarthError as failure:
-                error = failure.message
-    return render_template("validate.html", report=report, error=error)
+                # The page says why, with the status the API would answer (413 at a limit).
+                error, status = failure.message, failure.status
+    return render_template("validate.html", report=report, error=error), status

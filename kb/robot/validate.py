@@ -42,8 +42,10 @@ SPARQL queries over an in-memory :class:`~kb.store.OxigraphStore`, the reasoner,
 numpy; Python only makes one filtering pass to hand pyshacl and the reasoner the triples
 they need, and loops over findings, joints or matrices, never over triples.
 
-Untrusted input: the same readers as uploads (no DTD entity but plain internal ones, no
-external reference, the upload size limit); nothing but an unreadable file raises.
+Untrusted input: the same readers and limits as uploads (no DTD entity but plain internal
+ones, no external reference, the upload size limit, the nesting, triple, link, joint and
+chain limits of :mod:`kb.robot.limits`, the chain's checked before any check whose cost grows
+with it); nothing but an unreadable file or a limit raises.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from rdflib.namespace import OWL, RDF, RDFS
 
 from kb.robot import kinematics
 from kb.errors import BadInput
+from kb.robot.limits import DescriptionLimits, check_chain_cost
 from kb.robot.reasoning import SCHEMA_NAMESPACES, closure, srdl_axioms
 from kb.robot.model import Joint, Link, RobotModel, tree_problems
 from kb.robot.description import (checked_description, description_format, document_base_iri,
@@ -142,7 +145,8 @@ class Report:
 def validate_description(data: bytes, filename: str | None = None, *,
                          max_bytes: int | None = None, top_file: str | None = None,
                          xacro_arguments: Mapping[str, str] | None = None,
-                         limits: PackageLimits | None = None) -> Report:
+                         limits: PackageLimits | None = None,
+                         description_limits: DescriptionLimits | None = None) -> Report:
     """Validate a robot description: URDF, xacro (by its name), a ZIP of description
     packages (its top file ``top_file``), or SRDL as RDF/XML or Turtle (found from the content).
 
@@ -154,6 +158,10 @@ def validate_description(data: bytes, filename: str | None = None, *,
         Its name, for the report and for the base IRI of a document without one.
     max_bytes:
         Largest accepted file (default: the ``max_upload_bytes`` setting's default).
+    top_file, xacro_arguments, limits:
+        For a ZIP, as :func:`~kb.robot.description.read_robot_description` takes them.
+    description_limits:
+        What else it may cost (:mod:`kb.robot.limits`; the settings' defaults if ``None``).
 
     Raises
     ------
@@ -161,31 +169,34 @@ def validate_description(data: bytes, filename: str | None = None, *,
         Only when ``data`` cannot be read as RDF or URDF at all: not XML or Turtle, not
         well-formed, unsafe XML entities, a ZIP or xacro refused. Everything else is a finding.
     PayloadTooLarge
-        ``data`` is larger than ``max_bytes``.
+        ``data`` is larger than ``max_bytes``, or passes one of ``description_limits``.
     """
     data = checked_description(data, max_bytes)
+    bounds = description_limits or DescriptionLimits.from_settings()
     name = filename or "description"
     if is_zip(data) or is_xacro(filename):
         # Expanded and unpacked as the service would; what refuses the package is unreadable.
         try:
             model = read_robot_description(data, filename, max_bytes=max_bytes, top_file=top_file,
-                                           xacro_arguments=xacro_arguments, limits=limits)
+                                           xacro_arguments=xacro_arguments, limits=limits,
+                                           description_limits=bounds)
         except BadInput as error:
             if error.code != "bad_urdf" and error.code != "bad_robot":
                 raise
             return Report(name, _urdf_findings(error))
-        findings, model = _check(model.srdl, model.warnings, model)
+        findings, model = _check(model.srdl, model.warnings, model, bounds)
     elif description_format(data) == "urdf":
-        parse_urdf_document(data)
+        parse_urdf_document(data, bounds)
         try:
-            model = read_urdf(data)
+            model = read_urdf(data, limits=bounds)
         except BadInput as error:
             return Report(name, _urdf_findings(error))
-        findings, model = _check(model.srdl, model.warnings, model)
+        findings, model = _check(model.srdl, model.warnings, model, bounds)
     else:
         triples, warnings = parse_srdl(data, description_format(data),
-                                       base_iri=document_base_iri(filename, "robot"), max_bytes=len(data))
-        findings, model = _check(triples, warnings, None)
+                                       base_iri=document_base_iri(filename, "robot"), max_bytes=len(data),
+                                       limits=bounds)
+        findings, model = _check(triples, warnings, None, bounds)
     order = {severity: index for index, severity in enumerate(SEVERITIES)}
     findings.sort(key=lambda f: (order[f.severity], f.check, f.individual, f.property))
     return Report(name, findings, _laser_candidates(model))
@@ -204,8 +215,9 @@ def _laser_candidates(model: RobotModel | None) -> list[dict]:
 
 # -- the checks ------------------------------------------------------------------------------
 
-def _check(triples: list[Triple], reading_warnings: list[str],
-           model: RobotModel | None) -> tuple[list[Finding], RobotModel | None]:
+def _check(triples: list[Triple], reading_warnings: list[str], model: RobotModel | None,
+           limits: DescriptionLimits) -> tuple[list[Finding], RobotModel | None]:
+    check_chain_cost(triples, limits)  # before any check whose cost grows with the chain
     store = OxigraphStore(None)
     try:
         store.add_to_graph(_DESCRIPTION, triples)
@@ -218,7 +230,7 @@ def _check(triples: list[Triple], reading_warnings: list[str],
         robot = model.robot_iri if model is not None else (structure.robots[0] if structure.robots else "")
         if model is None and structure.sound:
             try:
-                model = model_from_srdl(triples, warnings=reading_warnings)
+                model = model_from_srdl(triples, warnings=reading_warnings, limits=limits)
             except BadInput as error:
                 findings.append(Finding("error", "reading", robot, "",
                                         f"the service cannot read this robot: {error.message}"))
@@ -230,7 +242,7 @@ def _check(triples: list[Triple], reading_warnings: list[str],
                          for warning in model.warnings if not ("mesh" in warning and "extent" in warning)]
         else:
             findings += [Finding("warning", "reading", robot, "", warning) for warning in reading_warnings]
-        findings += _reasoning(store, triples, structure.robots)
+        findings += _reasoning(store, triples, structure.robots, limits)
     finally:
         store.close()
     return findings, model
@@ -613,7 +625,8 @@ ORDER BY ?individual ?class ?predicate ?object
 """ % (_AXIOMS, _INFERRED, _DESCRIPTION, _DESCRIPTION, _DESCRIPTION)
 
 
-def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str]) -> list[Finding]:
+def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str],
+               limits: DescriptionLimits) -> list[Finding]:
     findings = []
     for row in store.query(_FUNCTIONAL):
         first, second = row["first"], row["second"]
@@ -634,7 +647,7 @@ def _reasoning(store: OxigraphStore, triples: list[Triple], robots: Iterable[str
     reasoned = _axiom_predicates()
     relevant = [triple for triple in triples
                 if triple[1] in reasoned or str(triple[1]).startswith(SCHEMA_NAMESPACES)]
-    inferred = closure(relevant + list(validation_axioms()) + assumed)
+    inferred = closure(relevant + list(validation_axioms()) + assumed, limits=limits)
     # Only the inferred classes are queried; the rest of the closure need not be stored.
     store.add_to_graph(_INFERRED, [triple for triple in inferred if triple[1] == RDF.type])
     seen = set()
