@@ -76,10 +76,11 @@ FILLERS = [
 
 @st.composite
 def hidden_service(draw) -> tuple[str, bool]:
-    """A query and whether its SERVICE keyword is spelled with escapes."""
+    """A query and whether its SERVICE keyword or endpoint name is spelled with escapes."""
     silent = draw(st.sampled_from(["", " SILENT", " silent"]))
     service = draw(keyword())
-    pattern = (f"{service}{silent} {draw(endpoint())} "
+    target = draw(endpoint())
+    pattern = (f"{service}{silent} {target} "
                f"{{ ?a ?b ?c . {draw(st.sampled_from(FILLERS))} }}")
     for _ in range(draw(st.integers(0, 3))):
         wrapper = draw(st.sampled_from([
@@ -103,7 +104,9 @@ def hidden_service(draw) -> tuple[str, bool]:
         "PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n", "prefix : <http://x/service#> ",
         "PREFIX e: <http://x/\\u0041#>\n"]))
     text = f"{prologue}PREFIX ep: <http://127.0.0.1:9/>\n{form} {{ {before} {pattern} {after} }}"
-    return text, "\\" in service
+    # Oxigraph reads no \u escape in a keyword or a prefixed name (the SPARQL grammar's
+    # code point escapes apply to the whole text; rdflib applies them, so both are refused).
+    return text, "\\" in service or "\\" in target
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
