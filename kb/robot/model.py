@@ -13,6 +13,7 @@ URDF (:mod:`kb.robot.urdf`) and SRDL (:mod:`kb.robot.srdl`) both produce a :clas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +27,26 @@ MOVABLE_TYPES = ("revolute", "continuous", "prismatic")
 #: The largest magnitude of any number of a description (a length in metres, an angle in
 #: radians, a scale): 1 km. A robot is a few metres; 1e308 m would put its laser nowhere a map is.
 MAX_MAGNITUDE = 1000.0
+
+
+def description_number(text: object, where: str, code: str) -> float:
+    """``text`` as a finite number within :data:`MAX_MAGNITUDE`.
+
+    Raises
+    ------
+    BadInput
+        (with ``code``, naming ``where``) not a number, not finite, or beyond 1 km.
+    """
+    try:
+        number = float(text)
+    except (TypeError, ValueError):
+        raise BadInput(f"{where} is not a number: {text!r}", code=code) from None
+    if not math.isfinite(number):
+        raise BadInput(f"{where} is not finite: {text!r}", code=code)
+    if abs(number) > MAX_MAGNITUDE:
+        raise BadInput(f"{where} is {text!r}, beyond {MAX_MAGNITUDE:g} (1 km, or 1000 rad): no part "
+                       "of a robot is that large", code=code)
+    return number
 
 
 @dataclass

@@ -20,7 +20,6 @@ before any parsing, so nothing is ever fetched and expansion is linear.
 
 from __future__ import annotations
 
-import math
 import re
 from collections import defaultdict
 from functools import lru_cache
@@ -32,7 +31,7 @@ from rdflib.namespace import OWL, RDF, RDFS, SKOS
 
 from kb.errors import BadInput
 from kb.robot.limits import DescriptionLimits, check_counts, check_triple_count, check_xml_depth
-from kb.robot.model import MAX_MAGNITUDE, Joint, Link, RobotModel, Shape, shape_box
+from kb.robot.model import Joint, Link, RobotModel, Shape, description_number, shape_box
 from kb.store import parse_rdf
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
@@ -218,7 +217,7 @@ def model_from_srdl(triples: list, *, warnings: list[str] | None = None,
     Raises
     ------
     BadInput
-        No joints or links; a malformed number, or one beyond 1 km (:data:`MAX_MAGNITUDE`);
+        No joints or links; a malformed number, or one beyond 1 km (:data:`~kb.robot.model.MAX_MAGNITUDE`);
         the joints do not make one tree (a cycle, two roots, a joint without its links).
     PayloadTooLarge
         More links or joints than ``limits`` allow (the settings' defaults if ``None``).
@@ -461,14 +460,4 @@ def _float(index, node, predicate, where: str) -> float | None:
 def _finite(value, where: str) -> float:
     # The datatype is ignored on purpose: KnowRob writes numbers as xsd:double, as
     # qudt-unit:Kilogram, or as plain strings.
-    text = str(value) if isinstance(value, Literal) else value
-    try:
-        number = float(text)
-    except (TypeError, ValueError):
-        raise BadInput(f"{where} is not a number: {text!r}", code="bad_srdl") from None
-    if not math.isfinite(number):
-        raise BadInput(f"{where} is not finite: {text!r}", code="bad_srdl")
-    if abs(number) > MAX_MAGNITUDE:
-        raise BadInput(f"{where} is {text!r}, beyond {MAX_MAGNITUDE:g} (1 km, or 1000 rad): no part "
-                       "of a robot is that large", code="bad_srdl")
-    return number
+    return description_number(str(value) if isinstance(value, Literal) else value, where, "bad_srdl")

@@ -28,7 +28,8 @@ from kb.errors import BadInput
 from kb.robot.limits import (DescriptionLimits, check_chain_cost, check_counts, check_triple_count,
                              check_xml_depth, model_chain_edges)
 from kb.robot.meshes import MeshUnreadable, distinct_vertices, read_mesh_vertices
-from kb.robot.model import JOINT_TYPES, MAX_MAGNITUDE, Joint, Link, RobotModel, Shape, shape_box, transform
+from kb.robot.model import (JOINT_TYPES, Joint, Link, RobotModel, Shape, description_number, shape_box,
+                            transform)
 from kb.literals import double
 from kb.vocab import KNOWROB, MATRIX_ENTRIES, RE, SRDL2_COMP
 
@@ -417,16 +418,7 @@ def _format(value: float) -> str:
 
 def _number(value: str, where: str) -> float:
     """Parse a finite number within :data:`~kb.robot.model.MAX_MAGNITUDE`; the error names ``where``."""
-    try:
-        number = float(value)
-    except ValueError:
-        raise BadInput(f"{where} is not a number: {value!r}", code="bad_urdf") from None
-    if not math.isfinite(number):
-        raise BadInput(f"{where} is not finite: {value!r}", code="bad_urdf")
-    if abs(number) > MAX_MAGNITUDE:
-        raise BadInput(f"{where} is {value!r}, beyond {MAX_MAGNITUDE:g} (1 km, or 1000 rad): no part "
-                       "of a robot is that large", code="bad_urdf")
-    return number
+    return description_number(value, where, "bad_urdf")
 
 
 
