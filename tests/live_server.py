@@ -109,6 +109,26 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
+def command_line(pid: int) -> bytes:
+    """The process's command line, its arguments joined by NUL (empty once it is gone)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def query_workers(pid: int) -> list[int]:
+    """The SPARQL query workers below ``pid`` (not the forkserver of description work, nor
+    multiprocessing's resource tracker)."""
+    return [child for child in descendants(pid) if b"kb.sparql.workers" in command_line(child)]
+
+
+def description_children(pid: int) -> list[int]:
+    """The children of the forkserver below ``pid``: the processes reading descriptions."""
+    return [child for forkserver in descendants(pid) if b"forkserver" in command_line(forkserver)
+            for child in descendants(forkserver)]
+
+
 def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -126,3 +146,21 @@ def rss_mib(pid: int) -> float:
     except OSError:
         pass
     return 0.0
+
+
+def seed_demo_data(data_dir: Path) -> tuple[str, str]:
+    """Store the demo environment and robot in ``data_dir``, make their maps and a write
+    token; return the token and the URL path of the localization map's PGM download."""
+    from kb.knowledge import KnowledgeBase
+    from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
+    from kb.service.requests import MapRequest, map_service
+    from kb.settings import Settings
+
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(data_dir)}, environ={}))
+    try:
+        seed_demo(knowledge_base)
+        answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+        token = knowledge_base.tokens.create("tester")
+    finally:
+        knowledge_base.close()
+    return token, next(entry["links"]["pgm"] for entry in answer["maps"] if entry["kind"] == "localization")

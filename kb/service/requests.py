@@ -14,6 +14,7 @@ map ids are hashes of what determines a map's content, so reuse is exact.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import math
 import threading
@@ -229,8 +230,9 @@ class MapService:
             raise Conflict(f"environment {environment!r} has no OctoMap whose layers could decide "
                            "between the robot's lasers", code="no_octomap")
         resolution = float(read_map(self.kb, self.kb.uid_of(facts["octomap"], "maps")).parameters["resolution"])
-        floor = facts["floor_height"]
-        return lambda a, b: layer_index(floor + a, resolution) == layer_index(floor + b, resolution)
+        # A partial of a module function, not a lambda: it travels to the child process
+        # that reads an attached description (kb.service.descriptions).
+        return functools.partial(_in_one_layer, facts["floor_height"], resolution)
 
     def resolve_robot(self, request: MapRequest, environment: str | None = None) -> str:
         """The uid of the stored robot, registering an attached SRDL first (with lasers in one
@@ -376,3 +378,8 @@ def map_service(knowledge_base: KnowledgeBase) -> MapService:
     """The one :class:`MapService` of ``knowledge_base``, shared by all its threads (one set
     of map locks, one set of kept answers)."""
     return knowledge_base.component(MapService)
+
+
+def _in_one_layer(floor: float, resolution: float, a: float, b: float) -> bool:
+    """Whether heights ``a`` and ``b`` above the floor lie in one voxel layer."""
+    return layer_index(floor + a, resolution) == layer_index(floor + b, resolution)
