@@ -68,7 +68,7 @@ def pyoctomap_insert(scans, resolution: float):
 
 
 def ours_insert(scans, resolution: float):
-    return insert_scans(scans, resolution)
+    return insert_scans(scans, resolution).octomap
 
 
 def same_leaves(ours, tree) -> bool:

@@ -19,7 +19,7 @@ from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, de
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
-RESOURCE_KINDS = ("environments", "robots", "maps")
+RESOURCE_KINDS = ("environments", "robots", "maps", "events", "jobs", "subscriptions", "deliveries")
 
 __all__ = ["KnowledgeBase", "RESOURCE_KINDS", "without_claims_on"]
 
@@ -214,12 +214,19 @@ class KnowledgeBase:
             return self._query_workers
 
     def close(self) -> None:
-        """End the query workers, then release the store. Closing twice does nothing."""
+        """End the components' threads (any with a ``close``) and the query workers, then
+        release the store. Closing twice does nothing."""
         with self._query_workers_lock:
             if self._closed:
                 return
             self._closed = True
             workers, self._query_workers = self._query_workers, None
+        with self._components_lock:
+            components = list(self._components.values())
+        for component in components:  # their threads first: they use the store
+            stop = getattr(component, "close", None)
+            if stop is not None:
+                stop()
         if workers is not None:
             workers.close()
         self.store.close()

@@ -4,8 +4,9 @@ A robot with scans but no OctoMap (the paper's "simple platforms with low comput
 power") sends them with their sensor poses; the service inserts them as octomap's
 ``insertPointCloud`` does (:mod:`kb.mapping.scans`) into the environment's current
 revision, or into a new tree, and stores the result, with its full log-odds (``.ot``),
-through :func:`~kb.service.environments.add_octomap_revision` like any other revision:
-its 2D maps follow as they do for an upload. The revision's graph says which scans
+through :func:`~kb.service.environments.merge_into_current` like a merged update: a
+revision of the one before (its author, the voxels changed), its maps remade and an
+``octomap.revised`` event in the same transaction. The revision's graph says which scans
 (each file's sha256, size, points and pose) and which sensor model made it.
 """
 
@@ -18,14 +19,14 @@ from dataclasses import dataclass
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
 
-from kb.errors import BadInput, PayloadTooLarge
+from kb.errors import BadInput
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, integer, now_literal
+from kb.mapping.octomap import OctoMap
 from kb.mapping.scan_files import read_scan_file
-from kb.mapping.scans import Scan, SensorModel, encode_octomap, insert_scans
-from kb.service.environments import add_octomap_revision, check_size, environment_facts
-from kb.service.maps import read_map, software_agent
-from kb.service.requests import map_service
+from kb.mapping.scans import Scan, SensorModel, insert_scans
+from kb.service.environments import check_size, environment_facts, environment_record, merge_into_current
+from kb.service.maps import software_agent
 from kb.store import Triple
 from kb.vocab import RE
 
@@ -42,9 +43,11 @@ class ScanFile:
 
 def insert_environment_scans(knowledge_base: KnowledgeBase, uid: str, files: Sequence[ScanFile], *,
                              resolution: object = None, max_range: object = -1.0,
-                             sensor_model: SensorModel = SensorModel()) -> dict:
+                             sensor_model: SensorModel = SensorModel(),
+                             author: str | None = None) -> dict:
     """Insert the scans of ``files``, in order, into environment ``uid``'s current OctoMap
-    (or a new one) and store the result as its new current revision.
+    (or a new one) and store the result as its new current revision, attributed to
+    ``author`` (the token's name).
 
     Returns
     -------
@@ -63,9 +66,11 @@ def insert_environment_scans(knowledge_base: KnowledgeBase, uid: str, files: Seq
     PayloadTooLarge
         A file over the upload limit, more points than ``scan_max_points`` or more
         changed voxels than ``scan_max_voxels``.
+    Conflict
+        Other revisions kept arriving while the scans were inserted (``busy_environment``).
     """
     settings = knowledge_base.settings
-    facts = environment_facts(knowledge_base, uid)
+    environment_facts(knowledge_base, uid)  # NotFound before reading the files
     if not files:
         raise BadInput("send at least one scan file (multipart field 'scan')", code="missing_file")
     scans: list[tuple[ScanFile, list[Scan]]] = []
@@ -78,28 +83,28 @@ def insert_environment_scans(knowledge_base: KnowledgeBase, uid: str, files: Seq
                                max_bytes=settings.max_upload_bytes)
         points += sum(scan.point_count for scan in found)
         scans.append((scan_file, found))
-    current = read_map(knowledge_base, knowledge_base.uid_of(facts["octomap"], "maps")) \
-        if facts["octomap"] else None
-    tree = map_service(knowledge_base).octomap(current) if current is not None else None
-    if resolution in (None, ""):
-        if tree is None:
-            raise BadInput(f"environment {uid!r} has no OctoMap yet: give the resolution "
-                           "(metres) of the one the scans make", code="missing_resolution")
-        resolution = tree.resolution
-    result = insert_scans([scan for _, found in scans for scan in found], resolution,
-                          octomap=tree, max_range=max_range, sensor_model=sensor_model,
-                          max_voxels=settings.scan_max_voxels)
-    data = encode_octomap(result, "ot")
-    if len(data) > settings.max_upload_bytes:
-        raise PayloadTooLarge(f"the OctoMap the scans make is {len(data)} bytes, more than "
-                              f"the {settings.max_upload_bytes} of any OctoMap "
-                              "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
+    inserted = [scan for _, found in scans for scan in found]
+    made: list[OctoMap] = []
 
-    def provenance(revision: URIRef) -> list[Triple]:
-        return _provenance(knowledge_base, revision, current.iri if current else None, scans,
-                           result.resolution, float(max_range), sensor_model)
+    def fuse(tree: OctoMap | None) -> tuple[OctoMap, int]:
+        chosen = resolution
+        if chosen in (None, ""):
+            if tree is None:
+                raise BadInput(f"environment {uid!r} has no OctoMap yet: give the resolution "
+                               "(metres) of the one the scans make", code="missing_resolution")
+            chosen = tree.resolution
+        result = insert_scans(inserted, chosen, octomap=tree, max_range=max_range,
+                              sensor_model=sensor_model, max_voxels=settings.scan_max_voxels)
+        made.append(result.octomap)
+        return result.octomap, result.changed_voxels
 
-    record = add_octomap_revision(knowledge_base, uid, data, "scans.ot", provenance)
+    def provenance(revision: URIRef, previous: str | None) -> list[Triple]:
+        return _provenance(knowledge_base, revision, previous, scans, made[-1].resolution,
+                           float(max_range), sensor_model)
+
+    merge_into_current(knowledge_base, uid, fuse, "scans.ot", author=author, change="scans",
+                       provenance=provenance)
+    record = environment_record(knowledge_base, uid)
     revision_id = record["octomap"]["id"] if record.get("octomap") else None
     return {**record, "revision": record.get("octomap"), "revision_id": revision_id,
             "scans": sum(len(found) for _, found in scans), "points": points}
