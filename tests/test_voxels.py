@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kb.errors import BadInput
-from kb.mapping.octomap import octomap_from_voxels, read_octomap
+from kb.mapping.octomap import OctoMap, octomap_from_voxels, read_octomap
 from kb.mapping.voxels import decode_voxels, encode_voxels, voxel_cut
 from tests.conftest import shared_file
 
@@ -66,3 +66,57 @@ def test_a_color_octree_keeps_its_colours():
 def test_a_budget_out_of_range_is_refused(budget):
     with pytest.raises(BadInput):
         voxel_cut(block_tree(), budget)
+
+
+def numpy_cut(octomap, max_boxes, threshold=0.5):
+    """The cut as first written, in numpy (np.diff over prefixes per depth): the
+    reference the one-pass kernels must equal."""
+    from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH
+    from kb.mapping.scans import morton_codes, morton_keys
+
+    index = np.flatnonzero(octomap.occupied(threshold))
+    codes = morton_codes(octomap.origin[index].astype(np.int64) + KEY_OFFSET)
+    depth = TREE_DEPTH - np.log2(octomap.size[index]).astype(np.int64)
+    order = np.argsort(codes, kind="stable")
+    codes, depth = codes[order], depth[order]
+    chosen = 1
+    for cut in range(TREE_DEPTH, 0, -1):
+        deep = depth > cut
+        prefixes = codes[deep] >> (3 * (TREE_DEPTH - cut))
+        distinct = int(np.count_nonzero(np.diff(prefixes))) + 1 if prefixes.size else 0
+        if int((~deep).sum()) + distinct <= max_boxes:
+            chosen = cut
+            break
+    level = np.minimum(depth, chosen)
+    start = (codes >> (3 * (TREE_DEPTH - level))) << (3 * (TREE_DEPTH - level))
+    keep = np.ones(start.shape[0], bool)
+    keep[1:] = (start[1:] != start[:-1]) | (level[1:] != level[:-1])
+    start, level = start[keep], level[keep]
+    edge = (np.int64(1) << (TREE_DEPTH - level)).astype(np.float64)
+    centre = (morton_keys(start) + edge[:, None] / 2 - KEY_OFFSET) * octomap.resolution
+    return chosen, np.column_stack([centre, edge * octomap.resolution]).astype(np.float32)
+
+
+@pytest.mark.parametrize("name, budgets", [
+    ("geb079.bt", (1, 50, 2_000, 4_000_000)),
+    ("fr_078_tidyup.bt", (10, 30_000, 4_000_000)),
+    ("orbslam2_octomap.ot", (100, 5_000)),
+])
+def test_the_one_pass_cut_equals_the_per_depth_numpy_cut_on_real_maps(name, budgets):
+    octomap = read_octomap(shared_file(f"octomaps/{name}").read_bytes())
+    for budget in budgets:
+        depth, boxes = numpy_cut(octomap, budget)
+        cut = voxel_cut(octomap, budget)
+        assert cut.depth == depth and cut.occupied == boxes.shape[0]
+        np.testing.assert_array_equal(cut.boxes, boxes)
+
+
+def test_leaves_out_of_code_order_are_sorted_before_the_cut():
+    octomap = read_octomap(shared_file("octomaps/geb079.bt").read_bytes())
+    reverse = slice(None, None, -1)
+    shuffled = OctoMap(octomap.resolution, octomap.tree_type, octomap.origin[reverse],
+                       octomap.size[reverse], octomap.log_odds[reverse])
+    for budget in (100, 4_000_000):
+        np.testing.assert_array_equal(voxel_cut(shuffled, budget).boxes,
+                                      voxel_cut(octomap, budget).boxes)
+        assert voxel_cut(shuffled, budget).depth == numpy_cut(octomap, budget)[0]

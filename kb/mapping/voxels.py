@@ -29,7 +29,8 @@ import numpy as np
 
 from kb.errors import BadInput
 from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH, OctoMap
-from kb.mapping.scans import morton_codes, morton_keys
+from kb.compiled import kernel
+from kb.mapping.scans import _spread, morton_keys
 
 MAGIC = b"RVX1"
 _HEADER = struct.Struct("<4sIIIIf3f3f")
@@ -78,17 +79,14 @@ def voxel_cut(octomap: OctoMap, max_boxes: int, *, free: bool = False,
         return VoxelCut(TREE_DEPTH, resolution, 0, np.zeros((0, 4), np.float32), None, empty, empty)
     low, high = octomap.extent()
     occupied = octomap.occupied(threshold)
-    codes, depth, color = _sorted_leaves(octomap, occupied)
-    chosen = 1
-    for cut in range(TREE_DEPTH, 0, -1):
-        if _count(codes, depth, cut) <= max_boxes:
-            chosen = cut
-            break
-    occupied_boxes, occupied_color = _boxes(codes, depth, chosen, color)
+    codes, depth, shared, color = _sorted_leaves(octomap, occupied)
+    fitting = np.flatnonzero(_counts(shared)[1:] <= max_boxes)
+    chosen = int(fitting[-1]) + 1 if fitting.size else 1
+    occupied_boxes, occupied_color = _boxes(codes, depth, shared, chosen, color)
     parts = [occupied_boxes]
     if free:
-        free_codes, free_depth, _ = _sorted_leaves(octomap, ~occupied)
-        free_boxes, _ = _boxes(free_codes, free_depth, chosen, None)
+        free_codes, free_depth, free_shared, _ = _sorted_leaves(octomap, ~occupied)
+        free_boxes, _ = _boxes(free_codes, free_depth, free_shared, chosen, None)
         # A free box of the cut that also holds an occupied leaf is drawn occupied only.
         parts.append(free_boxes[~_inside_any(free_boxes, occupied_boxes)])
     boxes = np.concatenate(parts)
@@ -99,35 +97,79 @@ def voxel_cut(octomap: OctoMap, max_boxes: int, *, free: bool = False,
 
 
 def _sorted_leaves(octomap: OctoMap, chosen: np.ndarray):
-    """Morton codes, depths (and colours) of the chosen leaves, in code order (the
-    decoder's depth-first order already is; other tables are sorted)."""
+    """Morton codes, depths, shared levels (and colours) of the chosen leaves, in code
+    order (a ``.bt`` stream puts a node's leaf children before its inner children's
+    subtrees, so its leaves are nearly in order and the stable sort is cheap).
+
+    A leaf's *shared level* is how many levels its code shares with the previous
+    leaf's (-1 for the first). Leaves never overlap, so a leaf starts a new box of the
+    cut at depth ``D`` exactly when its shared level is below ``D``: when the previous
+    leaf lies in another box of depth ``D``, whether it is shallower than ``D`` or not.
+    """
     index = np.flatnonzero(chosen)
-    codes = morton_codes(octomap.origin[index].astype(np.int64) + KEY_OFFSET)
-    depth = TREE_DEPTH - np.log2(octomap.size[index]).astype(np.int64)
+    codes, depth, in_order = _leaf_codes(octomap.origin, octomap.size, index)
     color = octomap.color[index] if octomap.color is not None else None
-    if codes.size > 1 and (codes[1:] < codes[:-1]).any():
+    if not in_order:
         order = np.argsort(codes, kind="stable")
         codes, depth = codes[order], depth[order]
         color = color[order] if color is not None else None
-    return codes, depth, color
+    return codes, depth, _shared_levels(codes), color
 
 
-def _count(codes: np.ndarray, depth: np.ndarray, cut: int) -> int:
-    deep = depth > cut
-    prefixes = codes[deep] >> (3 * (TREE_DEPTH - cut))
-    distinct = int(np.count_nonzero(np.diff(prefixes))) + 1 if prefixes.size else 0
-    return int((~deep).sum()) + distinct
+@kernel
+def _leaf_codes(origin, size, index):
+    """Morton code (of the key) and depth of each indexed leaf, and whether the codes
+    come out in ascending order; one pass."""
+    codes = np.empty(index.shape[0], np.int64)
+    depth = np.empty(index.shape[0], np.int8)
+    in_order = True
+    for j in range(index.shape[0]):
+        i = index[j]
+        code = np.int64(0)
+        for axis in range(3):
+            code |= _spread(np.int64(origin[i, axis] + 32768) & 0xFFFF) << axis
+        codes[j] = code
+        if j > 0 and code < codes[j - 1]:
+            in_order = False
+        level = 16
+        edge = size[i]
+        while edge > 1:
+            edge >>= 1
+            level -= 1
+        depth[j] = level
+    return codes, depth, in_order
 
 
-def _boxes(codes: np.ndarray, depth: np.ndarray, cut: int,
+@kernel
+def _shared_levels(codes):
+    """How many top levels (3 code bits each) each code shares with the previous one."""
+    shared = np.empty(codes.shape[0], np.int8)
+    for j in range(codes.shape[0]):
+        if j == 0:
+            shared[j] = -1
+            continue
+        diff = codes[j] ^ codes[j - 1]
+        levels = 0  # the levels, from the bottom, up to the highest that differs
+        while diff != 0:
+            diff >>= 3
+            levels += 1
+        shared[j] = 16 - levels
+    return shared
+
+
+def _counts(shared: np.ndarray) -> np.ndarray:
+    """Boxes of the cut at each depth 0 to 16: leaves whose shared level is below it."""
+    # shared + 1 runs from 0 (the first leaf) to 16; a leaf counts at depths above it.
+    histogram = np.bincount(shared.astype(np.int64) + 1, minlength=TREE_DEPTH + 1)
+    return np.cumsum(histogram)
+
+
+def _boxes(codes: np.ndarray, depth: np.ndarray, shared: np.ndarray, cut: int,
            color: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
     """Boxes (key-space centre and edge, in voxels) of sorted leaves at a cut."""
-    level = np.minimum(depth, cut)
-    start = (codes >> (3 * (TREE_DEPTH - level))) << (3 * (TREE_DEPTH - level))
-    keep = np.ones(start.shape[0], bool)
-    keep[1:] = (start[1:] != start[:-1]) | (level[1:] != level[:-1])
-    group = np.flatnonzero(keep)
-    start, level = start[group], level[group]
+    group = np.flatnonzero(shared < cut)
+    level = np.minimum(depth[group].astype(np.int64), cut)
+    start = (codes[group] >> (3 * (TREE_DEPTH - level))) << (3 * (TREE_DEPTH - level))
     keys = morton_keys(start).astype(np.float64)
     edge = (np.int64(1) << (TREE_DEPTH - level)).astype(np.float64)
     boxes = np.empty((start.shape[0], 4), np.float64)
