@@ -14,13 +14,16 @@ It prints, as medians of ``--repeat`` runs in this one process:
 - their ratio (the issue's goal: at most 0.5), and whether both trees have the same leaves;
 - for fr_campus.bt: the voxel route's body (gzipped) at the page's two budgets, its
   size and the time to make it (decoding the file, the cut, encoding, gzip), through
-  the application, cold (first request for the map) and cached.
+  the application, cold (first request for the map) and cached; then, in process, the
+  parts of the cold request: decoding, the cut, encoding and gzip at level 1 (the
+  route's) against level 6 (gzip's default), with the sizes.
 """
 
 from __future__ import annotations
 
 import argparse
 import bz2
+import gzip
 import io
 import statistics
 import sys
@@ -109,6 +112,25 @@ def voxel_route(data: Path) -> None:
                   f"{len(cold.data) / 1e6:.2f} MB gzipped, first request {cold_time * 1000:.0f} ms, "
                   f"cached {cached * 1000:.1f} ms")
         knowledge_base.close()
+    voxel_parts(campus)
+
+
+def voxel_parts(campus: bytes) -> None:
+    """Where a cold voxel request's time goes (median of 3 each)."""
+    from kb.mapping.octomap import read_octomap
+    from kb.mapping.voxels import encode_voxels, voxel_cut
+
+    decode, octomap = median_seconds(lambda: read_octomap(campus), 3)
+    print(f"fr_campus.bt parts: decode {decode * 1000:.0f} ms ({octomap.leaf_count:,} leaves)")
+    for budget in (30_000, 400_000):
+        cut_time, cut = median_seconds(lambda: voxel_cut(octomap, budget), 3)
+        encode, body = median_seconds(lambda: encode_voxels(cut), 3)
+        fast, small = median_seconds(lambda: gzip.compress(body, compresslevel=1, mtime=0), 3)
+        slow, smaller = median_seconds(lambda: gzip.compress(body, compresslevel=6, mtime=0), 3)
+        print(f"  max_boxes={budget:>7}: cut {cut_time * 1000:.0f} ms, encode {encode * 1000:.0f} ms, "
+              f"gzip -1 {fast * 1000:.0f} ms ({len(small) / 1e6:.2f} MB), "
+              f"gzip -6 {slow * 1000:.0f} ms ({len(smaller) / 1e6:.2f} MB), "
+              f"gzip -1 / -6 time {fast / slow:.2f}, size {len(small) / len(smaller):.2f}")
 
 
 def main() -> None:
