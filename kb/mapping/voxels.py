@@ -96,7 +96,8 @@ def voxel_cut(octomap: OctoMap, max_boxes: int, *, free: bool = False,
                     occupied_color, np.asarray(low, np.float32), np.asarray(high, np.float32))
 
 
-def _sorted_leaves(octomap: OctoMap, chosen: np.ndarray):
+def _sorted_leaves(octomap: OctoMap, chosen: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Morton codes, depths, shared levels (and colours) of the chosen leaves, in code
     order (a ``.bt`` stream puts a node's leaf children before its inner children's
     subtrees, so its leaves are nearly in order and the stable sort is cheap).
