@@ -478,22 +478,25 @@ def _read_legacy_bt(data: bytes) -> OctoMap:
     return _read_bt_stream(data, 16, size, resolution, "OcTree")
 
 
-def check_resolution(resolution: object) -> float:
+def check_resolution(resolution: object, what: str = "OctoMap resolution", code: str = "bad_octomap") -> float:
     """``resolution`` as a float, if it is a number of metres from :data:`MIN_RESOLUTION` to
     :data:`MAX_RESOLUTION`.
+
+    ``what`` names it in the error (an OctoMap header's, or a caller's argument) and ``code``
+    is the error's code.
 
     Raises
     ------
     BadInput
-        It is not a number in that range (``bad_octomap``).
+        It is not a number in that range (``code``, ``bad_octomap`` by default).
     """
     try:
         value = float(resolution)
     except (TypeError, ValueError):
         value = math.nan
     if not (MIN_RESOLUTION <= value <= MAX_RESOLUTION):
-        raise BadInput(f"OctoMap resolution must be from {MIN_RESOLUTION} to {MAX_RESOLUTION:g} metres, "
-                       f"got {resolution!r}", code="bad_octomap")
+        raise BadInput(f"{what} must be from {MIN_RESOLUTION} to {MAX_RESOLUTION:g} metres, "
+                       f"got {resolution!r}", code=code)
     return value
 
 

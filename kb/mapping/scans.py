@@ -44,7 +44,8 @@ import numpy as np
 from kb.compiled import inline, kernel
 from kb.errors import BadInput, PayloadTooLarge
 from kb.mapping.fusion import Fused, prune_tree, set_voxels
-from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH, OctoMap, _logodds, max_likelihood, write_bt, write_ot
+from kb.mapping.octomap import (KEY_OFFSET, TREE_DEPTH, OctoMap, _logodds, check_resolution, max_likelihood,
+                                 write_bt, write_ot)
 
 #: Key space of one axis (octomap's ``2 * tree_max_val``).
 KEY_RANGE = 2 * KEY_OFFSET
@@ -538,7 +539,7 @@ def scan_update(points: np.ndarray, origin: np.ndarray, resolution: float,
     """
     points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     origin = np.ascontiguousarray(origin, dtype=np.float32).reshape(3)
-    resolution = _check_resolution(resolution)
+    resolution = check_resolution(resolution, "resolution", "bad_resolution")
     factor = 1.0 / resolution
     occupied = _table(2 * max(1, points.shape[0]))
     _endpoint_keys(points, origin, factor, float(max_range), occupied)
@@ -564,18 +565,6 @@ def scan_update(points: np.ndarray, origin: np.ndarray, resolution: float,
                               f"{max_voxels} (setting ROBOEARTH_SCAN_MAX_VOXELS)",
                               code="too_many_voxels")
     return ScanUpdate(free_codes, occupied_codes)
-
-
-def _check_resolution(resolution: object) -> float:
-    try:
-        value = float(resolution)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise BadInput(f"resolution must be a number of metres, got {resolution!r}",
-                       code="bad_resolution") from None
-    if not (math.isfinite(value) and 0.001 <= value <= 100.0):
-        raise BadInput(f"resolution must be between 0.001 and 100 metres, got {resolution!r}",
-                       code="bad_resolution")
-    return value
 
 
 def insert_scans(scans: Iterable[Scan], resolution: float, *, octomap: OctoMap | None = None,
@@ -609,7 +598,7 @@ def insert_scans(scans: Iterable[Scan], resolution: float, *, octomap: OctoMap |
     PayloadTooLarge
         More than ``max_voxels`` voxels would change.
     """
-    resolution = _check_resolution(resolution)
+    resolution = check_resolution(resolution, "resolution", "bad_resolution")
     if octomap is not None and not math.isclose(octomap.resolution, resolution, rel_tol=1e-9):
         raise BadInput(f"the scans' resolution {resolution} m differs from the OctoMap's "
                        f"{octomap.resolution} m", code="resolution_mismatch")
