@@ -21,16 +21,17 @@ import hashlib
 import io
 import json
 import sys
+import time
 import urllib.error
 import urllib.parse
 import urllib.request
 import uuid
 import zipfile
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["Client", "ServiceError", "HashMismatch", "FetchedMap", "FetchedMaps", "package_zip",
+__all__ = ["Client", "ServiceError", "HashMismatch", "FetchedMap", "FetchedMaps", "Event", "package_zip",
            "top_in_folder_zip"]
 
 _CHUNK = 64 * 1024
@@ -77,6 +78,18 @@ class FetchedMaps:
     @property
     def navigation(self) -> FetchedMap | None:
         return self.of_kind("navigation")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One event of the service's stream: its id (they sort in order), type and JSON data."""
+
+    id: str
+    type: str
+    data: str
+
+    def json(self) -> dict:
+        return json.loads(self.data)
 
 
 def _terminal_progress(label: str, done: int, total: int | None) -> None:
@@ -186,6 +199,60 @@ class Client:
             body["joint_positions"] = {name: float(value) for name, value in joint_positions.items()}
         return self._json("POST", "/api/map-requests", json.dumps(body).encode("utf-8"), "application/json")
 
+    def environment(self, uid: str) -> dict:
+        """An environment's record (``GET /api/environments/{uid}``): its current OctoMap,
+        revisions and maps."""
+        return self._json("GET", "/api/environments/" + urllib.parse.quote(uid, safe=""))
+
+    # -- the event stream -------------------------------------------------------------------
+
+    def _event_stream(self, environment: str | None, last_event_id: str | None):
+        query = "?" + urllib.parse.urlencode({"environment": environment}) if environment else ""
+        headers = {"Accept": "text/event-stream"}
+        if last_event_id:
+            headers["Last-Event-ID"] = last_event_id
+        return self._open("GET", "/api/events" + query, headers=headers)
+
+    def latest_event_id(self, environment: str | None = None) -> str | None:
+        """The id of the newest event so far (``None``: none yet): where a stream opened now
+        starts, as its first comment names it."""
+        with self._event_stream(environment, None) as stream:
+            for raw in stream:
+                line = raw.decode("utf-8").rstrip("\r\n")
+                if line.startswith(": events after "):
+                    start = line[len(": events after "):]
+                    return None if start == "the first" else start
+        return None
+
+    def events(self, environment: str | None = None, last_event_id: str | None = None, *,
+               on_reconnect: Callable[[str], None] | None = None) -> Iterator[Event]:
+        """The service's events (``GET /api/events``, of one environment if given) after
+        ``last_event_id``, forever: when the stream ends or fails it is reopened with
+        ``Last-Event-ID`` set to the last event yielded, so none is missed or repeated.
+
+        ``on_reconnect(message)`` hears each failure before the wait (0.5 s, doubling to
+        30 s). A refusal other than a 5xx (an unknown environment) raises :class:`ServiceError`.
+        """
+        delay = 0.5
+        while True:
+            try:
+                with self._event_stream(environment, last_event_id) as stream:
+                    delay = 0.5
+                    for event in _parse_events(stream):
+                        last_event_id = event.id
+                        yield event
+                failure = "the stream ended"
+            except ServiceError as error:
+                if error.status < 500:
+                    raise
+                failure = str(error)
+            except OSError as error:
+                failure = str(error)
+            if on_reconnect is not None:
+                on_reconnect(f"event stream: {failure}; reconnecting in {delay:.1f} s")
+            time.sleep(delay)
+            delay = min(delay * 2, 30.0)
+
     # -- downloads --------------------------------------------------------------------------
 
     def download(self, map_entry: Mapping, role: str = "zip") -> bytes:
@@ -288,6 +355,28 @@ def package_zip(folder: Path) -> bytes:
                 info.compress_type = zipfile.ZIP_DEFLATED
                 archive.writestr(info, path.read_bytes())
     return buffer.getvalue()
+
+
+def _parse_events(stream: Iterable[bytes]) -> Iterator[Event]:
+    """Server-Sent Events, as the WHATWG parsing rules read them (id, event, data lines);
+    only events with an id (the service gives each one)."""
+    fields: dict[str, str] = {}
+    data: list[str] = []
+    for raw in stream:
+        line = raw.decode("utf-8").rstrip("\r\n")
+        if not line:
+            if data and "id" in fields:
+                yield Event(fields["id"], fields.get("event", "message"), "\n".join(data))
+            fields, data = {}, []
+            continue
+        if line.startswith(":"):
+            continue
+        name, _, value = line.partition(":")
+        value = value[1:] if value.startswith(" ") else value
+        if name == "data":
+            data.append(value)
+        elif name in ("id", "event"):
+            fields[name] = value
 
 
 def _multipart(fields: list[tuple[str, str]], files: list[tuple[str, str, bytes]]) -> tuple[bytes, str]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import click
 
 from kb.errors import RoboEarthError
@@ -64,10 +66,27 @@ def watch(server_url: str, environment: str, folder: str, robot: str | None, max
     """Keep local map files current: follow the environment's events, print each change."""
     from pathlib import Path
 
-    from server.watch import Watcher
+    from roboearth.client import Client
+    from roboearth.watch import Watcher
 
-    Watcher(server_url, environment, Path(folder), robot=robot,
-            say=lambda line: click.echo(line)).run(max_events)
+    with _client_errors(server_url):
+        Watcher(Client(server_url, timeout=30.0), environment, Path(folder), robot=robot,
+                say=lambda line: click.echo(line)).run(max_events)
+
+
+@contextlib.contextmanager
+def _client_errors(server_url: str):
+    """A robot-side client's failures (roboearth.client) as one-line command errors."""
+    from roboearth.client import HashMismatch, ServiceError
+
+    try:
+        yield
+    except ServiceError as error:
+        raise click.ClickException(f"the service refused: {error.message} ({error.status} {error.code})") from None
+    except HashMismatch as error:
+        raise click.ClickException(f"download refused: {error}") from None
+    except OSError as error:
+        raise click.ClickException(f"cannot reach {server_url}: {error}") from None
 
 
 @main.group()
@@ -423,12 +442,12 @@ def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...]
     from pathlib import Path
 
     from kb.robot.xacro_expansion import parse_xacro_arguments
-    from roboearth.client import Client, HashMismatch, ServiceError, package_zip, top_in_folder_zip
+    from roboearth.client import Client, ServiceError, package_zip, top_in_folder_zip
 
     client = Client(server_url, token=token)
     positions = dict(map(_joint_value, joints))
     path = Path(robot)
-    try:
+    with _client_errors(server_url):
         srdl = robot_uid = None
         if path.exists():
             data = package_zip(path) if path.is_dir() else path.read_bytes()
@@ -451,12 +470,6 @@ def fetch(server_url: str, environment: str, robot: str, joints: tuple[str, ...]
             robot_uid = robot
         fetched = client.maps_for(environment, Path(directory), robot=robot_uid, srdl=srdl, laser=laser,
                                   joint_positions=positions)
-    except ServiceError as error:
-        raise click.ClickException(f"the service refused: {error.message} ({error.status} {error.code})") from None
-    except HashMismatch as error:
-        raise click.ClickException(f"download refused: {error}") from None
-    except OSError as error:
-        raise click.ClickException(f"cannot reach {server_url}: {error}") from None
     answer = fetched.answer
     click.echo(f"robot {answer['robot']}: base laser {answer['laser']['link']} at {answer['laser']['height']:.3f} m")
     for warning in answer.get("warnings", []):

@@ -44,8 +44,16 @@ import numpy as np
 from kb.compiled import inline, kernel
 from kb.errors import BadInput, PayloadTooLarge
 from kb.mapping.fusion import Fused, prune_tree, set_voxels
-from kb.mapping.octomap import (KEY_OFFSET, TREE_DEPTH, OctoMap, _logodds, check_resolution, max_likelihood,
-                                 write_bt, write_ot)
+from kb.mapping.octomap import (
+    KEY_OFFSET,
+    TREE_DEPTH,
+    OctoMap,
+    _logodds,
+    check_resolution,
+    max_likelihood,
+    write_bt,
+    write_ot,
+)
 
 #: Key space of one axis (octomap's ``2 * tree_max_val``).
 KEY_RANGE = 2 * KEY_OFFSET
