@@ -1,5 +1,6 @@
 """The robot's side against a real server on loopback: `roboearth fetch` and roboearth.client,
-a package ZIP over HTTP, and a download whose bytes were changed on the way refused."""
+a package ZIP over HTTP, and a download whose bytes were changed on the way refused (by fetch,
+the client and roboearth watch)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from kb.mapping.grid import localization_map, read_map_server
 from kb.mapping.octomap import octomap_from_voxels, read_octomap, write_bt
 from kb.service.demo import hospital_room_voxels
 from roboearth.client import Client, HashMismatch
+from roboearth.watch import Watcher
 from tests.conftest import REPOSITORY, shared_file
 from tests.live_server import LAUNCHER, free_port, running_server
 from tests.package_fixtures import pr2_package_zip
@@ -104,7 +106,7 @@ class _CorruptingProxy(http.server.BaseHTTPRequestHandler):
             status, payload, reply_headers = response.status, response.read(), response.headers
         except urllib.error.HTTPError as error:
             status, payload, reply_headers = error.code, error.read(), error.headers
-        if self.path.endswith(".zip") and payload:
+        if self.path.endswith((".zip", ".bt", ".pgm")) and payload:
             payload = payload[:40] + bytes([payload[40] ^ 0xFF]) + payload[41:]
         self.send_response(status)
         for name in ("Content-Type", "ETag"):
@@ -141,6 +143,11 @@ def test_a_download_whose_bytes_do_not_match_its_etag_is_refused_and_nothing_wri
         with pytest.raises(HashMismatch):
             Client(proxied).maps_for("room", tmp_path / "client-maps", robot="burger")
         assert not (tmp_path / "client-maps").exists()
+        # roboearth watch downloads through the same client: checked the same way.
+        watcher = Watcher(Client(proxied), "room", tmp_path / "watched")
+        with pytest.raises(HashMismatch, match="ETag"):
+            watcher.sync()
+        assert not list((tmp_path / "watched").glob("octomap.*"))
     finally:
         proxy.shutdown()
         proxy.server_close()
