@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from rdflib import BNode, Literal, URIRef
 from rdflib.namespace import RDFS, XSD
@@ -180,3 +182,44 @@ def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_node
     assert [str(row["label"]) for row in rows] == ["box"]
     store.replace_graphs({G: [], G + "2": [(S, RDFS.label, Literal("new"))]})
     assert store.graph_names() == [G + "2"]
+
+
+def test_no_result_iterator_outlives_its_thread_in_a_traceback(tmp_path):
+    """pyoxigraph's result iterators may only be dropped by the thread that made them: one
+    kept by a traceback's frames (an exception held in a reference cycle) and collected
+    later on another thread raised there, in whatever test ran then."""
+    import gc
+    import threading
+
+    from kb.sparql.results import negotiate
+
+    store = OxigraphStore(tmp_path / "store")
+    store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
+                            for i in range(5)])
+    kept = []
+
+    def refused_in_a_thread():
+        try:
+            store.answer("SELECT ?s WHERE { ?s ?p ?o }", formats=negotiate(None, ()), row_limit=2,
+                         time_limit=5)
+        except BadInput as error:
+            error.cycle = error  # keep it, and its traceback's frames, for the collector
+            kept.append(error)
+
+    gc.disable()
+    try:
+        worker = threading.Thread(target=refused_in_a_thread)
+        worker.start()
+        worker.join()
+        assert kept and kept[0].code == "too_many_rows"
+        kept.clear()
+        unraisable = []
+        previous, sys.unraisablehook = sys.unraisablehook, unraisable.append
+        try:
+            gc.collect()
+        finally:
+            sys.unraisablehook = previous
+    finally:
+        gc.enable()
+        store.close()
+    assert unraisable == []

@@ -160,7 +160,10 @@ class OxigraphStore:
               default_graphs: Sequence[str] | None = None,
               named_graphs: Sequence[str] | None = None) -> QueryResult:
         result = self._execute(text, bindings, union_default_graph, default_graphs, named_graphs)
-        return _collect(result)
+        try:
+            return _collect(result)
+        finally:
+            del result  # see _collect
 
     def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
                default_graphs: Sequence[str] | None = None,
@@ -211,37 +214,46 @@ class OxigraphStore:
             raise
         except (OSError, RuntimeError) as error:
             raise _store_fault(error) from None
-        kind = GRAPH if isinstance(result, ox.QueryTriples) else SOLUTIONS
-        name = formats.get(kind)
-        if name is None:
-            raise not_acceptable_for(kind)
-        media_type = BY_NAME[name].media_type
         try:
-            if isinstance(result, ox.QueryBoolean):
-                return Answer(result.serialize(format=_RESULTS_FORMATS[name]), media_type)
-            # The first TSV line is the header; N-Triples has none.
-            lines = _LineLimitedBuffer(row_limit + (kind == SOLUTIONS), deadline)
-            if kind == SOLUTIONS:
-                result.serialize(output=lines, format=ox.QueryResultsFormat.TSV)
-                body = lines.getvalue()
-                if name != "tsv":
-                    body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
-                        format=_RESULTS_FORMATS[name])
-            else:
-                result.serialize(output=lines, format=ox.RdfFormat.N_TRIPLES)
-                body = lines.getvalue()
-                if name != "ntriples":
-                    body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
-        except _TooManyLines:
-            raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
-                           code="too_many_rows") from None
-        except _PastDeadline:
-            raise QueryTimeout("the query ran past the time limit and was stopped") from None
-        except (OSError, RuntimeError) as error:
-            raise _store_fault(error) from None
-        except ValueError as error:
-            raise BadInput(f"the query failed: {error}", code="query_failed") from None
-        return Answer(body or b"", media_type)
+            return self._serialise(result, formats, row_limit, deadline)
+        finally:
+            del result  # see _collect
+
+    def _serialise(self, result, formats: Negotiated, row_limit: int, deadline: float) -> Answer:
+        try:
+            kind = GRAPH if isinstance(result, ox.QueryTriples) else SOLUTIONS
+            name = formats.get(kind)
+            if name is None:
+                raise not_acceptable_for(kind)
+            media_type = BY_NAME[name].media_type
+            try:
+                if isinstance(result, ox.QueryBoolean):
+                    return Answer(result.serialize(format=_RESULTS_FORMATS[name]), media_type)
+                # The first TSV line is the header; N-Triples has none.
+                lines = _LineLimitedBuffer(row_limit + (kind == SOLUTIONS), deadline)
+                if kind == SOLUTIONS:
+                    result.serialize(output=lines, format=ox.QueryResultsFormat.TSV)
+                    body = lines.getvalue()
+                    if name != "tsv":
+                        body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
+                            format=_RESULTS_FORMATS[name])
+                else:
+                    result.serialize(output=lines, format=ox.RdfFormat.N_TRIPLES)
+                    body = lines.getvalue()
+                    if name != "ntriples":
+                        body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
+            except _TooManyLines:
+                raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                               code="too_many_rows") from None
+            except _PastDeadline:
+                raise QueryTimeout("the query ran past the time limit and was stopped") from None
+            except (OSError, RuntimeError) as error:
+                raise _store_fault(error) from None
+            except ValueError as error:
+                raise BadInput(f"the query failed: {error}", code="query_failed") from None
+            return Answer(body or b"", media_type)
+        finally:
+            result = None  # see _collect
 
     def graph_names(self) -> list[str]:
         return [node.value for node in self._store.named_graphs() if isinstance(node, ox.NamedNode)]
@@ -320,17 +332,24 @@ class _LineLimitedBuffer:
 
 
 def _collect(result) -> QueryResult:
-    if isinstance(result, ox.QueryBoolean):
-        return bool(result)
-    if isinstance(result, ox.QuerySolutions):
-        variables = [variable.value for variable in result.variables]
-        rows = Rows(variables)
-        for solution in result:
-            rows.rows.append({name: _term_from_ox(solution[name])
-                              for name in variables if solution[name] is not None})
-        return rows
-    return [(_term_from_ox(triple.subject), _term_from_ox(triple.predicate), _term_from_ox(triple.object))
-            for triple in result]
+    # pyoxigraph's result iterators may only be dropped by the thread that made them (pyo3
+    # "unsendable"): one kept alive by a traceback's frame until the garbage collector
+    # frees it, on whatever thread runs it then, raises there. So no frame keeps one: the
+    # callers delete theirs in `finally`, and this function its own.
+    try:
+        if isinstance(result, ox.QueryBoolean):
+            return bool(result)
+        if isinstance(result, ox.QuerySolutions):
+            variables = [variable.value for variable in result.variables]
+            rows = Rows(variables)
+            for solution in result:
+                rows.rows.append({name: _term_from_ox(solution[name])
+                                  for name in variables if solution[name] is not None})
+            return rows
+        return [(_term_from_ox(triple.subject), _term_from_ox(triple.predicate),
+                 _term_from_ox(triple.object)) for triple in result]
+    finally:
+        result = solution = None
 
 
 def decode_answer(answer: Answer) -> QueryResult:
