@@ -43,8 +43,10 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 #: Modules the forkserver imports once, so that children start with them loaded (the
-#: readers, the reasoner, the validator's SHACL engine).
-PRELOAD = ("kb.service.robots", "kb.service.environments", "kb.robot.validate", "reasonable", "pyshacl")
+#: readers, the reasoner, the validator's SHACL engine, the OctoMap fusion and scan insertion
+#: with their compiled kernels).
+PRELOAD = ("kb.service.robots", "kb.service.environments", "kb.service.scans", "kb.mapping.warmup",
+           "kb.robot.validate", "reasonable", "pyshacl")
 #: Seconds between two looks at a working child's memory.
 _MEMORY_CHECK_INTERVAL = 0.05
 _PR_SET_PDEATHSIG = 1

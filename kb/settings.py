@@ -150,6 +150,16 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("description_workers", 2,
             "Uploaded descriptions read and reasoned over at the same time, each in a child "
             "process; further uploads wait up to the time limit, then get 503.", _positive_int),
+    Setting("octomap_time_limit", 60.0,
+            "Seconds the work on one OctoMap (decoding an upload; decoding the current "
+            "revision, fusing an update or inserting scans into it and writing the .ot) may take, "
+            "in a child process killed past it.", _positive_float),
+    Setting("octomap_memory_limit", 3072,
+            "MiB of its own memory the child process working on an OctoMap may use before it "
+            "is killed (checked every 0.05 s); 0 for no limit.", _non_negative_int),
+    Setting("octomap_workers", 2,
+            "OctoMaps decoded, fused or scanned into at the same time, each in a child process; "
+            "further requests wait up to the time limit, then get 503.", _positive_int),
     Setting("scan_max_points", 10_000_000,
             "Most points one scan upload (all its files) or build-octomap run may insert.",
             _positive_int),

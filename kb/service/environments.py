@@ -5,16 +5,27 @@ the OctoMap revisions uploaded for it (each a map graph of its own) and any impo
 description (RoboEarth's environment files: a room in a building on a street, with
 ``knowrob:roomNumber``). Uploads are decoded and validated before anything is stored,
 and the environment graph and its revision's graph are committed in one transaction.
+
+The numeric work on an OctoMap, whose cost the caller's file decides (decoding an upload;
+decoding the current revision, fusing an update or inserting scans into it, pruning and
+writing the ``.ot``), runs in a child process killed at the ``octomap_time_limit`` and
+``octomap_memory_limit`` settings (:func:`octomap_runner`): the child gets the bytes, the
+current revision's blob digest (it opens the blob store from the settings) and the
+parameters, and returns the new file and a :class:`TreeSummary`. The commit stays here.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from functools import partial
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF, RDFS
 
+from kb.blobs import open_blob_store
+from kb.bounded import BoundedRunner
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.mapping.grid import read_map_server, to_pgm
 from kb.identifiers import check_uid
@@ -24,6 +35,7 @@ from kb.service.maps import (content_map_id, file_triples, map_header, read_map,
                              record_from_triples, store_file, store_grid_files)
 from kb.mapping.octomap import OT_HEADER, OctoMap, read_octomap, write_ot
 from kb.service.descriptions import read_rdf_description
+from kb.settings import Settings
 from kb.store import Triple
 from kb.vocab import KNOWROB, RE, ROBOEARTH
 
@@ -145,56 +157,62 @@ def merge_octomap_update(knowledge_base: KnowledgeBase, uid: str, update: bytes,
     NotFound
         No such environment.
     """
+    environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
+    check_size(knowledge_base, update, "OctoMap file")
+    revision = merge_into_current(knowledge_base, uid, partial(_fuse_update, uid, update), "merged.ot",
+                                  author=author, change="update")
+    return revision_record(knowledge_base, uid, revision)
+
+
+def _fuse_update(uid: str, update: bytes, current: OctoMap | None) -> tuple[OctoMap, int]:
+    """:func:`merge_octomap_update`'s fusion, done in the child."""
     from kb.mapping.fusion import fuse_octomaps
 
-    environment_facts(knowledge_base, uid)  # NotFound before decoding a file for nothing
-    decoded = _decode_octomap(knowledge_base, update)
-
-    def fuse(current: OctoMap | None) -> tuple[OctoMap, int]:
-        if current is None:
-            raise Conflict(f"environment {uid!r} has no OctoMap to merge an update into; upload one "
-                           f"with POST /api/environments/{uid}/octomaps", code="no_octomap")
-        fused = fuse_octomaps(current, decoded)
-        return fused.octomap, fused.changed_voxels
-
-    revision = merge_into_current(knowledge_base, uid, fuse, "merged.ot", author=author, change="update")
-    return revision_record(knowledge_base, uid, revision)
+    decoded = read_octomap(update)
+    if current is None:
+        raise Conflict(f"environment {uid!r} has no OctoMap to merge an update into; upload one "
+                       f"with POST /api/environments/{uid}/octomaps", code="no_octomap")
+    fused = fuse_octomaps(current, decoded)
+    return fused.octomap, fused.changed_voxels
 
 
 def merge_into_current(knowledge_base: KnowledgeBase, uid: str,
                        fuse: Callable[[OctoMap | None], tuple[OctoMap, int]], name: str, *,
                        author: str | None, change: str,
-                       provenance: Callable[[URIRef, str | None], list[Triple]] | None = None) -> str:
+                       provenance: Callable[[URIRef, str | None, TreeSummary], list[Triple]] | None = None,
+                       ) -> str:
     """Make environment ``uid``'s next revision from its current one: ``fuse`` gets the
     current tree (``None`` when there is none) and returns the new tree and how many
-    voxels changed; the tree is written as ``.ot`` (log-odds kept) and committed
-    (:func:`_commit_revision`) unless another revision became current meanwhile, when
-    the fusion is redone on that one. ``provenance`` gets the new revision's IRI and the
-    one it was fused into. Returns the new revision's IRI.
+    voxels changed; the tree is written as ``.ot`` (log-odds kept), all of it in a bounded
+    child (:func:`octomap_runner`), so ``fuse`` must pickle (a module-level function, a
+    :func:`functools.partial` of one over plain data). The file is committed
+    (:func:`_commit_revision`) here unless another revision became current meanwhile, when
+    the fusion is redone on that one. ``provenance`` gets the new revision's IRI, the one
+    it was fused into and the new tree's summary. Returns the new revision's IRI.
 
     Raises
     ------
     Conflict
         Other revisions kept arriving while this one was fused (``busy_environment``).
     PayloadTooLarge
-        The new tree's file is over the upload limit.
+        The new tree's file is over the upload limit, or its making passed the time or
+        memory limit of :func:`octomap_runner` (the message names the setting).
     """
-    from kb.service.requests import map_service
+    from kb.service.requests import octomap_role
 
     facts = environment_facts(knowledge_base, uid)
     for _ in range(_MERGE_ATTEMPTS):
         based_on = facts["octomap"]
-        current = read_map(knowledge_base, knowledge_base.uid_of(based_on, "maps")) if based_on else None
-        tree, changed_voxels = fuse(map_service(knowledge_base).octomap(current) if current else None)
-        data = write_ot(tree)
-        if len(data) > knowledge_base.settings.max_upload_bytes:
-            raise PayloadTooLarge(f"the merged OctoMap is {len(data)} bytes, more than the "
-                                  f"{knowledge_base.settings.max_upload_bytes} of any OctoMap "
-                                  "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
+        digest = None
+        if based_on:
+            record = read_map(knowledge_base, knowledge_base.uid_of(based_on, "maps"))
+            digest = record.files[octomap_role(record)].sha256
+        data, summary, changed_voxels = knowledge_base.component(octomap_runner).run(
+            _make_revision, knowledge_base.settings, digest, fuse)
         revision = _commit_revision(
-            knowledge_base, uid, data, name, tree, author=author, change=change,
+            knowledge_base, uid, data, name, summary, author=author, change=change,
             changed_voxels=changed_voxels, based_on=based_on or _NO_REVISION,
-            provenance=(lambda iri: provenance(iri, based_on)) if provenance else None)
+            provenance=(lambda iri: provenance(iri, based_on, summary)) if provenance else None)
         if revision is not None:
             return revision
         facts = environment_facts(knowledge_base, uid)  # another revision won: fuse into it
@@ -206,8 +224,54 @@ def merge_into_current(knowledge_base: KnowledgeBase, uid: str,
 _NO_REVISION = ""
 
 
+def octomap_runner(knowledge_base: KnowledgeBase) -> BoundedRunner:
+    """The knowledge base's one runner of OctoMap work (``knowledge_base.component``)."""
+    settings = knowledge_base.settings
+    return BoundedRunner(time_limit=settings.octomap_time_limit,
+                         memory_limit_mib=settings.octomap_memory_limit,
+                         concurrency=settings.octomap_workers, what="the work on the OctoMap",
+                         time_setting="setting ROBOEARTH_OCTOMAP_TIME_LIMIT",
+                         memory_setting="setting ROBOEARTH_OCTOMAP_MEMORY_LIMIT")
+
+
+@dataclass(frozen=True)
+class TreeSummary:
+    """What a revision's graph says of its tree, computed where the tree was decoded."""
+
+    resolution: float
+    tree_type: str
+    leaves: int
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    @classmethod
+    def of(cls, octomap: OctoMap) -> TreeSummary:
+        low, high = octomap_extent(octomap)
+        return cls(float(octomap.resolution), octomap.tree_type, len(octomap.size), low, high)
+
+
+def _summarize_upload(data: bytes) -> TreeSummary:
+    """An uploaded OctoMap decoded (which validates it), in the child."""
+    return TreeSummary.of(read_octomap(data))
+
+
+def _make_revision(settings: Settings, digest: str | None,
+                   fuse: Callable[[OctoMap | None], tuple[OctoMap, int]]) -> tuple[bytes, TreeSummary, int]:
+    """In the child: the current revision's blob ``digest`` read and decoded, ``fuse`` done
+    on it, the result written as ``.ot``; the file, its summary and the voxels changed."""
+    current = read_octomap(open_blob_store(settings).get(digest)) if digest else None
+    tree, changed_voxels = fuse(current)
+    del current
+    data = write_ot(tree)
+    if len(data) > settings.max_upload_bytes:
+        raise PayloadTooLarge(f"the merged OctoMap is {len(data)} bytes, more than the "
+                              f"{settings.max_upload_bytes} of any OctoMap "
+                              "(setting ROBOEARTH_MAX_UPLOAD_BYTES)")
+    return data, TreeSummary.of(tree), int(changed_voxels)
+
+
 def _commit_revision(knowledge_base: KnowledgeBase, uid: str, data: bytes, name: str | None,
-                     decoded: OctoMap, *, author: str | None, change: str,
+                     decoded: TreeSummary, *, author: str | None, change: str,
                      changed_voxels: int | None, based_on: str | None,
                      provenance: Callable[[URIRef], list[Triple]] | None = None) -> str | None:
     """Store ``data`` as environment ``uid``'s new current revision, in one transaction
@@ -291,24 +355,25 @@ def list_revisions(knowledge_base: KnowledgeBase, uid: str) -> list[dict]:
     return revisions
 
 
-def _decode_octomap(knowledge_base: KnowledgeBase, data: bytes) -> OctoMap:
+def _decode_octomap(knowledge_base: KnowledgeBase, data: bytes) -> TreeSummary:
+    """An uploaded OctoMap checked for size and decoded in a bounded child."""
     check_size(knowledge_base, data, "OctoMap file")
-    return read_octomap(data)
+    return knowledge_base.component(octomap_runner).run(_summarize_upload, data)
 
 
 def _octomap_revision(knowledge_base: KnowledgeBase, environment: URIRef, data: bytes,
-                      name: str | None, octomap: OctoMap) -> tuple[URIRef, list[Triple]]:
+                      name: str | None, octomap: TreeSummary) -> tuple[URIRef, list[Triple]]:
     role = "ot" if data.startswith(OT_HEADER) else "bt"
     stored = store_file(knowledge_base, role, data, _file_name(name, role))
     map_id = content_map_id("octomap", str(environment), stored.sha256)
     revision = URIRef(knowledge_base.iri("maps", map_id))
-    low, high = octomap_extent(octomap)
+    low, high = octomap.low, octomap.high
     box = URIRef(f"{revision}#extent")
     triples = map_header(knowledge_base, map_id, "octomap", str(environment)) + [
         (revision, RDF.type, ROBOEARTH.OctoMap),
         (revision, RE.resolution, double(octomap.resolution)),
         (revision, RE.treeType, Literal(octomap.tree_type)),
-        (revision, RE.leafCount, Literal(len(octomap.size))),
+        (revision, RE.leafCount, Literal(octomap.leaves)),
         (revision, RE.extent, box),
         (box, RDF.type, RE.BoundingBox),
         (box, RE.minX, double(low[0])), (box, RE.minY, double(low[1])), (box, RE.minZ, double(low[2])),

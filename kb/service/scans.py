@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
@@ -25,7 +26,8 @@ from kb.literals import double, integer, now_literal
 from kb.mapping.octomap import OctoMap
 from kb.mapping.scan_files import read_scan_file
 from kb.mapping.scans import Scan, SensorModel, insert_scans
-from kb.service.environments import check_size, environment_facts, environment_record, merge_into_current
+from kb.service.environments import (TreeSummary, check_size, environment_facts, environment_record,
+                                     merge_into_current)
 from kb.service.maps import software_agent
 from kb.store import Triple
 from kb.vocab import RE
@@ -84,30 +86,34 @@ def insert_environment_scans(knowledge_base: KnowledgeBase, uid: str, files: Seq
         points += sum(scan.point_count for scan in found)
         scans.append((scan_file, found))
     inserted = [scan for _, found in scans for scan in found]
-    made: list[OctoMap] = []
 
-    def fuse(tree: OctoMap | None) -> tuple[OctoMap, int]:
-        chosen = resolution
-        if chosen in (None, ""):
-            if tree is None:
-                raise BadInput(f"environment {uid!r} has no OctoMap yet: give the resolution "
-                               "(metres) of the one the scans make", code="missing_resolution")
-            chosen = tree.resolution
-        result = insert_scans(inserted, chosen, octomap=tree, max_range=max_range,
-                              sensor_model=sensor_model, max_voxels=settings.scan_max_voxels)
-        made.append(result.octomap)
-        return result.octomap, result.changed_voxels
-
-    def provenance(revision: URIRef, previous: str | None) -> list[Triple]:
-        return _provenance(knowledge_base, revision, previous, scans, made[-1].resolution,
+    def provenance(revision: URIRef, previous: str | None, made: TreeSummary) -> list[Triple]:
+        return _provenance(knowledge_base, revision, previous, scans, made.resolution,
                            float(max_range), sensor_model)
 
-    merge_into_current(knowledge_base, uid, fuse, "scans.ot", author=author, change="scans",
-                       provenance=provenance)
+    merge_into_current(knowledge_base, uid,
+                       partial(_insert, uid, inserted, resolution, max_range, sensor_model,
+                               settings.scan_max_voxels),
+                       "scans.ot", author=author, change="scans", provenance=provenance)
     record = environment_record(knowledge_base, uid)
     revision_id = record["octomap"]["id"] if record.get("octomap") else None
     return {**record, "revision": record.get("octomap"), "revision_id": revision_id,
             "scans": sum(len(found) for _, found in scans), "points": points}
+
+
+def _insert(uid: str, inserted: list[Scan], resolution: object, max_range: object,
+            sensor_model: SensorModel, max_voxels: int, tree: OctoMap | None) -> tuple[OctoMap, int]:
+    """The scans inserted into ``tree`` (or a new tree), in the bounded child of
+    :func:`~kb.service.environments.merge_into_current`."""
+    chosen = resolution
+    if chosen in (None, ""):
+        if tree is None:
+            raise BadInput(f"environment {uid!r} has no OctoMap yet: give the resolution "
+                           "(metres) of the one the scans make", code="missing_resolution")
+        chosen = tree.resolution
+    result = insert_scans(inserted, chosen, octomap=tree, max_range=max_range,
+                          sensor_model=sensor_model, max_voxels=max_voxels)
+    return result.octomap, result.changed_voxels
 
 
 def _provenance(knowledge_base: KnowledgeBase, revision: URIRef, previous: str | None,
