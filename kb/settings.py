@@ -154,7 +154,7 @@ SETTINGS: tuple[Setting, ...] = (
             "Seconds the work on one OctoMap (decoding an upload; decoding the current "
             "revision, fusing an update or inserting scans into it and writing the .ot) may take, "
             "in a child process killed past it.", _positive_float),
-    Setting("octomap_memory_limit", 3072,
+    Setting("octomap_memory_limit", 2048,
             "MiB of its own memory the child process working on an OctoMap may use before it "
             "is killed (checked every 0.05 s); 0 for no limit.", _non_negative_int),
     Setting("octomap_workers", 2,

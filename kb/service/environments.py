@@ -212,7 +212,8 @@ def merge_into_current(knowledge_base: KnowledgeBase, uid: str,
         revision = _commit_revision(
             knowledge_base, uid, data, name, summary, author=author, change=change,
             changed_voxels=changed_voxels, based_on=based_on or _NO_REVISION,
-            provenance=(lambda iri: provenance(iri, based_on, summary)) if provenance else None)
+            provenance=(lambda iri, previous=based_on, made=summary: provenance(iri, previous, made))
+            if provenance else None)
         if revision is not None:
             return revision
         facts = environment_facts(knowledge_base, uid)  # another revision won: fuse into it
