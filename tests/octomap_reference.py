@@ -10,11 +10,14 @@ from __future__ import annotations
 import functools
 import gc
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyoctomap
+import pytest
+import yaml
 
 
 @dataclass(frozen=True)
@@ -91,3 +94,32 @@ def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,
                 np.maximum.at(state, (rows + dy, cols + dx), value[chosen])
     cells = np.select([state == 2, state == 1], [100, 0], -1).astype(np.int8)
     return cells, (x_min * leaves.resolution, y_min * leaves.resolution)
+
+
+def map_server_cells(yaml_bytes: bytes, image_bytes: bytes) -> tuple[np.ndarray, tuple[float, float]]:
+    """Cells (row 0 = lowest y) and origin (x, y) of a map_server PGM and its YAML, read
+    the way ROS 1 ``map_server`` reads a trinary map (0 occupied, 254 free, 205 unknown:
+    any other grey level fails here), with no code of ``kb.mapping.grid``."""
+    document = yaml.safe_load(yaml_bytes)
+    header = re.match(rb"P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(\d+)\s+(\d+)\s", image_bytes)
+    assert header is not None, "not a binary PGM"
+    width, height, maxval = (int(value) for value in header.groups())
+    assert maxval == 255
+    pixels = np.frombuffer(image_bytes[header.end():], np.uint8)
+    assert pixels.size == width * height, "the PGM's size disagrees with its header"
+    assert set(np.unique(pixels).tolist()) <= {0, 205, 254}, "a grey level map_savers never write"
+    cells = np.select([pixels == 0, pixels == 254], [100, 0], -1).astype(np.int8)
+    origin = document["origin"]
+    assert document["mode"] == "trinary" and document["negate"] == 0 and origin[2] == 0.0
+    return cells.reshape(height, width)[::-1], (float(origin[0]), float(origin[1]))
+
+
+def assert_same_map(found: tuple[np.ndarray, tuple[float, float]],
+                    expected: tuple[np.ndarray, tuple[float, float]]) -> None:
+    """Two (cells, origin) pairs agree: same shape and cells, origins to a micrometre."""
+    cells, origin = found
+    reference, reference_origin = expected
+    assert cells.shape == reference.shape
+    differ = int((cells != reference).sum())
+    assert differ == 0, f"{differ} of {cells.size} cells differ from octomap's reference"
+    assert origin == pytest.approx(tuple(float(v) for v in reference_origin), abs=1e-6)

@@ -6,21 +6,49 @@ import threading
 
 import pytest
 
-from kb.service.demo import DEMO_URDF, hospital_room_voxels
-from kb.service.environments import environment_record, register_environment
+from rdflib import URIRef
+
 from kb.errors import BadInput, Conflict, NotFound
-from kb.mapping.grid import localization_map, navigation_map, to_pgm
+from kb.knowledge import KnowledgeBase
+from kb.mapping.octomap import octomap_from_voxels, write_bt
+from kb.service.demo import DEMO_URDF, hospital_room_voxels
+from kb.service.environments import (add_octomap_revision, attach_semantic_map, environment_record,
+                                     register_environment, upload_occupancy_map)
 from kb.service.maps import map_file, read_map
-from kb.mapping.octomap import octomap_from_voxels, read_octomap, write_bt
-from kb.service.robots import register_robot
 from kb.service.requests import MapRequest, map_service
+from kb.service.robots import register_robot
+from kb.settings import Settings
+from kb.vocab import RE
+from tests.conftest import shared_file
+from tests.octomap_reference import assert_same_map, map_server_cells, octomap_leaves, reference_map
 from tests.robots_for_tests import mobile_robot_urdf
+
+
+def room_with_pillar(pillar: bool = False) -> bytes:
+    """The demo room as a .bt; with ``pillar``, a 0.2 m square pillar at x, y 2.0-2.2 m up to 2 m."""
+    occupied, free, corner = hospital_room_voxels()
+    if pillar:
+        occupied[44:48, 44:48, 1:41] = True
+        free &= ~occupied
+    return write_bt(octomap_from_voxels(occupied, free, 0.05, corner))
 
 
 @pytest.fixture
 def room_bt() -> bytes:
-    occupied, free, corner = hospital_room_voxels()
-    return write_bt(octomap_from_voxels(occupied, free, 0.05, corner))
+    return room_with_pillar()
+
+
+def saved(tmp_path, name: str, data: bytes):
+    """``data`` as a file, for pyoctomap to read."""
+    path = tmp_path / name
+    path.write_bytes(data)
+    return path
+
+
+def stored_map(knowledge_base, map_id: str):
+    """The cells and origin of a stored 2D map, read from its files as map_server would."""
+    record = read_map(knowledge_base, map_id)
+    return map_server_cells(map_file(knowledge_base, record, "yaml")[0], map_file(knowledge_base, record, "pgm")[0])
 
 
 @pytest.fixture
@@ -48,21 +76,124 @@ def test_a_first_request_generates_both_maps_and_a_second_reuses_them(stocked):
     assert len([m for m in environment_record(stocked, "room")["maps"] if m["kind"] != "octomap"]) == 2
 
 
-def test_the_maps_follow_the_extraction_rules(stocked, room_bt):
+def test_the_maps_follow_the_extraction_rules(stocked, room_bt, tmp_path):
     answer = ask(stocked, environment="room", robot="rover")
     maps = by_kind(answer)
-    octomap = read_octomap(room_bt)
-    laser = answer["laser"]["height"]
-    assert laser == pytest.approx(0.25)
-    record = read_map(stocked, maps["localization"]["id"])
-    pgm, _ = map_file(stocked, record, "pgm")
-    assert pgm == to_pgm(localization_map(octomap, laser))
-    navigation = read_map(stocked, maps["navigation"]["id"])
+    leaves = octomap_leaves(saved(tmp_path, "room.bt", room_bt))
+    assert answer["laser"]["height"] == pytest.approx(0.25)
+    # 0.25 m / 0.05 m: layer 5.
+    assert (maps["localization"]["parameters"]["first_layer"], maps["localization"]["parameters"]["last_layer"]) == (5, 5)
+    assert_same_map(stored_map(stocked, maps["localization"]["id"]), reference_map(leaves, 5, 5))
     # The rover's body spans 0.02 m (its base) to 1.02 m (its mast); the band starts
     # 0.05 m of clearance above the bottom: [0.07, 1.02) covers layers 1 to 20.
+    navigation = read_map(stocked, maps["navigation"]["id"])
     assert (navigation.parameters["first_layer"], navigation.parameters["last_layer"]) == (1, 20)
-    pgm, _ = map_file(stocked, navigation, "pgm")
-    assert pgm == to_pgm(navigation_map(octomap, 0.07, 1.02))
+    assert_same_map(stored_map(stocked, maps["navigation"]["id"]), reference_map(leaves, 1, 20))
+
+
+# A robot of 0.27 m laser and a body from 0 m to 1.0 m, on floors at several heights,
+# with several ground clearances. Worked by hand, resolution 0.05 m:
+#   laser layer = floor((floor + 0.27) / 0.05);
+#   band [floor + 0 + clearance, floor + 1.0): layers floor(bottom / 0.05) .. ceil(top / 0.05) - 1.
+@pytest.mark.parametrize("floor_height, clearance, laser_layer, first, last", [
+    (0.0, 0.05, 5, 1, 19),      # 0.27 -> 5.4;  [0.05, 1.00) -> 1 .. 20 - 1
+    (0.40, 0.05, 13, 9, 27),    # 0.67 -> 13.4; [0.45, 1.40) -> 9 .. 28 - 1
+    (0.40, 0.12, 13, 10, 27),   # 0.67 -> 13.4; [0.52, 1.40) -> 10 .. 28 - 1
+    (-0.30, 0.20, -1, -2, 13),  # -0.03 -> -0.6; [-0.10, 0.70) -> -2 .. 14 - 1
+])
+def test_floor_height_and_ground_clearance_move_the_layers_as_worked_by_hand(
+        tmp_path, room_bt, floor_height, clearance, laser_layer, first, last):
+    settings = Settings.load({"data": str(tmp_path / "data"), "ground_clearance": clearance}, environ={})
+    knowledge_base = KnowledgeBase(settings, in_memory=True)
+    try:
+        register_environment(knowledge_base, "room", octomap=room_bt, floor_height=floor_height)
+        register_robot(knowledge_base, "hand", mobile_robot_urdf("hand", 0.27, 1.0), "hand.urdf")
+        maps = by_kind(ask(knowledge_base, environment="room", robot="hand"))
+        local, navigation = maps["localization"]["parameters"], maps["navigation"]["parameters"]
+        assert (local["first_layer"], local["last_layer"]) == (laser_layer, laser_layer)
+        assert (navigation["first_layer"], navigation["last_layer"]) == (first, last)
+        assert navigation["floor_height"] == pytest.approx(floor_height)
+        assert navigation["ground_clearance"] == pytest.approx(clearance)
+        leaves = octomap_leaves(saved(tmp_path, "room.bt", room_bt))
+        assert_same_map(stored_map(knowledge_base, maps["localization"]["id"]),
+                        reference_map(leaves, laser_layer, laser_layer))
+        assert_same_map(stored_map(knowledge_base, maps["navigation"]["id"]), reference_map(leaves, first, last))
+    finally:
+        knowledge_base.close()
+
+
+def test_a_new_revision_becomes_current_and_the_maps_follow_it(stocked, tmp_path):
+    before = by_kind(ask(stocked, environment="room", robot="rover"))
+    pillared = room_with_pillar(pillar=True)
+    record = add_octomap_revision(stocked, "room", pillared, "pillared.bt")
+    assert record["octomap"]["id"] != before["octomap"]["id"]
+    after = by_kind(ask(stocked, environment="room", robot="rover"))
+    assert after["octomap"]["id"] == record["octomap"]["id"]
+    for kind in ("localization", "navigation"):
+        assert after[kind]["id"] != before[kind]["id"] and after[kind]["generated"] is True
+        assert read_map(stocked, after[kind]["id"]).derived_from == sorted(
+            [stocked.iri("maps", record["octomap"]["id"]), stocked.iri("robots", "rover")])
+    leaves = octomap_leaves(saved(tmp_path, "pillared.bt", pillared))
+    assert_same_map(stored_map(stocked, after["localization"]["id"]), reference_map(leaves, 5, 5))
+    assert_same_map(stored_map(stocked, after["navigation"]["id"]), reference_map(leaves, 1, 20))
+    cells, origin = stored_map(stocked, after["localization"]["id"])
+    row, column = round((2.1 - origin[1]) / 0.05), round((2.1 - origin[0]) / 0.05)
+    assert cells[row, column] == 100 and stored_map(stocked, before["localization"]["id"])[0][row, column] == 0
+    # The earlier revision's maps stay, and the next request reuses the new ones.
+    listed = {entry["id"] for entry in environment_record(stocked, "room")["maps"]}
+    assert {before["localization"]["id"], after["localization"]["id"], before["octomap"]["id"]} <= listed
+    assert all(entry["generated"] is False for entry in ask(stocked, environment="room", robot="rover")["maps"])
+
+
+def _new_revision(knowledge_base):
+    add_octomap_revision(knowledge_base, "room", room_with_pillar(pillar=True))
+    return lambda answer: by_kind(answer)["octomap"]["id"] == environment_record(knowledge_base, "room")["octomap"]["id"]
+
+
+def _semantic_map(knowledge_base):
+    attach_semantic_map(knowledge_base, "room", shared_file("environments/ias_hospital_room.owl").read_bytes())
+    return lambda answer: "semantic" in by_kind(answer)
+
+
+def _uploaded_map(knowledge_base):
+    folder = shared_file("maps/turtlebot3_world_nav2/map.yaml").parent
+    upload_occupancy_map(knowledge_base, "room", (folder / "map.yaml").read_bytes(), (folder / "map.pgm").read_bytes())
+    return lambda answer: "occupancy" in by_kind(answer)
+
+
+def _robot_replaced(knowledge_base):
+    register_robot(knowledge_base, "rover", mobile_robot_urdf("rover", 0.6, 1.5), "rover.urdf", replace=True)
+    return lambda answer: answer["laser"]["height"] == pytest.approx(0.6)
+
+
+def _floor_raised_by_update(knowledge_base):
+    environment = knowledge_base.iri("environments", "room")
+    knowledge_base.store.update(
+        f"PREFIX re: <{RE}> DELETE {{ GRAPH <{environment}> {{ <{environment}> re:floorHeight ?h }} }} "
+        f"INSERT {{ GRAPH <{environment}> {{ <{environment}> re:floorHeight 0.5 }} }} "
+        f"WHERE {{ GRAPH <{environment}> {{ <{environment}> re:floorHeight ?h }} }}")
+    return lambda answer: by_kind(answer)["localization"]["parameters"]["first_layer"] == 15  # (0.5 + 0.25) / 0.05
+
+
+def _semantic_map_dropped(knowledge_base):
+    dropped = by_kind(ask(knowledge_base, environment="room", robot="other"))["semantic"]["id"]
+    knowledge_base.store.drop_graph(knowledge_base.iri("maps", dropped))
+    return lambda answer: "semantic" not in by_kind(answer)
+
+
+@pytest.mark.parametrize("write", [_new_revision, _semantic_map, _uploaded_map, _robot_replaced,
+                                   _floor_raised_by_update, _semantic_map_dropped],
+                         ids=lambda write: write.__name__.strip("_"))
+def test_every_kind_of_write_makes_the_kept_answers_stale(stocked, write):
+    register_robot(stocked, "other", mobile_robot_urdf("other", 0.4, 1.2), "other.urdf")
+    if write is _semantic_map_dropped:
+        _semantic_map(stocked)
+    first = ask(stocked, environment="room", robot="rover")
+    assert ask(stocked, environment="room", robot="rover") == {**first, "maps": [
+        {**entry, "generated": False} for entry in first["maps"]]}  # kept, as it was
+    holds = write(stocked)
+    assert not holds(first), "the write does not change the answer: the test would prove nothing"
+    assert holds(ask(stocked, environment="room", robot="rover"))
 
 
 def test_the_navigation_map_shows_the_table_top_the_laser_cannot_see(stocked):

@@ -1,0 +1,334 @@
+"""Each error code, caused the way a caller would cause it, asserted by name with a message
+that names the problem; nothing is stored by a refused write.
+
+Codes answered over HTTP are checked in the rendered body (``{"error": {"code", "message"}}``)
+and status; codes of the library and the command line, on the exception.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from kb.errors import BadInput, Conflict, CorruptData, RoboEarthError
+from kb.knowledge import KnowledgeBase
+from kb.mapping.grid import band_layers
+from kb.mapping.octomap import octomap_from_voxels, write_bt
+from kb.robot.description import description_format
+from kb.robot.kinematics import link_pose
+from kb.robot.urdf import read_urdf
+from kb.service.demo import DEMO_URDF
+from kb.settings import Settings
+from server.app import create_app
+from tests.robot_fixtures import MOBILE
+from tests.test_api import auth, request_maps, room_bt, stocked, token, upload_environment, upload_robot  # noqa: F401
+
+ENDLESS = ("SELECT (COUNT(*) AS ?c) WHERE { "
+           + " ".join(f"VALUES ?{v} {{ {' '.join(str(n) for n in range(100))} }}" for v in "vwxyz") + " }")
+
+
+def refused(response, status: int, code: str, *named: str) -> dict:
+    """The error body of ``response``, checked: status, code, and each of ``named`` in its message."""
+    body = response.get_json()
+    assert response.status_code == status, body
+    assert body["error"]["code"] == code, body
+    for word in named:
+        assert word in body["error"]["message"], body
+    return body["error"]
+
+
+def multipart(client, path, auth, **fields):
+    data = {name: (io.BytesIO(value), f"{name}.bin") if isinstance(value, bytes) else value
+            for name, value in fields.items()}
+    return client.post(path, data=data, headers=auth, content_type="multipart/form-data")
+
+
+# -- the SPARQL endpoint ---------------------------------------------------------------
+
+def test_a_query_body_in_another_charset_is_415_bad_charset(client):
+    response = client.post("/sparql", data="ASK {}".encode("latin-1"),
+                           content_type="application/sparql-query; charset=latin-1")
+    refused(response, 415, "bad_charset", "latin-1")
+
+
+def test_a_query_body_that_is_not_utf8_is_bad_encoding(client):
+    response = client.post("/sparql", data=b"ASK { \xff }", content_type="application/sparql-query")
+    refused(response, 400, "bad_encoding", "UTF-8")
+
+
+def test_two_queries_in_one_request_are_multiple_queries(client):
+    refused(client.get("/sparql?query=ASK%7B%7D&query=ASK%7B%7D"), 400, "multiple_queries", "got 2")
+    both = client.post("/sparql?query=ASK%7B%7D", data=b"ASK {}", content_type="application/sparql-query")
+    refused(both, 400, "multiple_queries", "not both")
+
+
+def test_an_answer_the_chosen_format_cannot_hold_is_query_failed(client):
+    # JSON-LD has no RDF 1.2 triple terms: the writer fails, and the caller is told why.
+    query = "CONSTRUCT { <urn:s> <urn:p> ?t } WHERE { BIND(<<( <urn:a> <urn:b> <urn:c> )>> AS ?t) }"
+    response = client.get("/sparql", query_string={"query": query}, headers={"Accept": "application/ld+json"})
+    refused(response, 400, "query_failed", "JSON-LD")
+
+
+def test_a_named_query_refuses_a_parameter_it_does_not_declare(knowledge_base):
+    with pytest.raises(BadInput) as caught:
+        knowledge_base.run("environments", colour="red")
+    assert caught.value.code == "unknown_parameter"
+    assert "colour" in caught.value.message and "environment" in caught.value.message
+
+
+def test_a_query_worker_killed_under_a_query_is_query_worker_failed(tmp_path):
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 20.0, "query_workers": 1}, environ={}))
+    try:
+        assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
+        (worker,) = knowledge_base._worker_pool().worker_pids()
+        killer = threading.Timer(0.5, os.kill, (worker, signal.SIGKILL))
+        killer.start()
+        started = time.monotonic()
+        with pytest.raises(RoboEarthError) as caught:
+            knowledge_base.public_answer(ENDLESS)
+        killer.join()
+        assert caught.value.code == "query_worker_failed" and caught.value.status == 500
+        assert "worker" in caught.value.message
+        assert time.monotonic() - started < 10
+        assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")  # replaced
+    finally:
+        knowledge_base.close()
+
+
+# -- environments ----------------------------------------------------------------------
+
+def test_an_environment_uid_that_is_taken_is_environment_exists(stocked, auth, room_bt, knowledge_base):
+    before = sorted(knowledge_base.store.graph_names())
+    refused(upload_environment(stocked, auth, room_bt, label="Another"), 409, "environment_exists", "'room'")
+    assert sorted(knowledge_base.store.graph_names()) == before
+
+
+@pytest.mark.parametrize("floor_height", ["high", "inf", "20000"])
+def test_a_floor_height_that_is_not_metres_is_bad_floor_height(client, auth, room_bt, knowledge_base, floor_height):
+    response = upload_environment(client, auth, room_bt, floor_height=floor_height)
+    refused(response, 400, "bad_floor_height", "floor_height", floor_height)
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_an_environment_without_any_file_is_missing_file(client, auth, knowledge_base):
+    refused(upload_environment(client, auth, None), 400, "missing_file", "OctoMap")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_a_robot_upload_without_its_description_is_missing_file(client, auth):
+    response = client.post("/api/robots", data={"uid": "r"}, headers=auth, content_type="multipart/form-data")
+    refused(response, 400, "missing_file", "'description'")
+
+
+def test_an_empty_octomap_file_is_empty_upload(client, auth, knowledge_base):
+    refused(upload_environment(client, auth, b""), 400, "empty_upload", "empty")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_an_octomap_claiming_too_many_nodes_is_octomap_too_large(client, auth, knowledge_base):
+    claim = b"# Octomap OcTree binary file\nid OcTree\nsize 999999999999\nres 0.05\ndata\n" + b"\x00" * 64
+    refused(upload_environment(client, auth, claim), 400, "octomap_too_large", "999999999999")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_an_octomap_without_a_resolution_is_bad_octomap(client, auth, knowledge_base):
+    headless = b"# Octomap OcTree binary file\nid OcTree\nsize 1\ndata\n\x00\x00"
+    refused(upload_environment(client, auth, headless), 400, "bad_octomap", "'res'")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_a_semantic_map_without_the_individual_is_not_a_semantic_map(stocked, auth, knowledge_base):
+    before = sorted(knowledge_base.store.graph_names())
+    turtle = b"@prefix ex: <http://example.org/> .\nex:kitchen a ex:Room .\n"
+    response = multipart(stocked, "/api/environments/room/semantic-maps", auth, semantic_map=turtle)
+    refused(response, 400, "not_a_semantic_map", "SemanticEnvironmentMap")
+    assert sorted(knowledge_base.store.graph_names()) == before
+
+
+def test_an_uploaded_map_with_a_bad_resolution_is_bad_map(stocked, auth, knowledge_base):
+    before = sorted(knowledge_base.store.graph_names())
+    pgm = b"P5\n2 2\n255\n" + bytes([0, 254, 205, 0])
+    response = multipart(stocked, "/api/environments/room/maps", auth,
+                         yaml=b"image: map.pgm\nresolution: -1\norigin: [0, 0, 0]\n", image=pgm)
+    refused(response, 400, "bad_map", "resolution")
+    assert sorted(knowledge_base.store.graph_names()) == before
+
+
+def test_an_uploaded_map_of_too_many_pixels_is_grid_too_large(stocked, auth):
+    giant = b"P5\n100000 100000\n255\n" + bytes(16)
+    response = multipart(stocked, "/api/environments/room/maps", auth,
+                         yaml=b"image: map.pgm\nresolution: 0.05\norigin: [0, 0, 0]\nnegate: 0\n"
+                              b"occupied_thresh: 0.65\nfree_thresh: 0.196\n", image=giant)
+    refused(response, 400, "grid_too_large", "100000 x 100000")
+
+
+# -- robots ----------------------------------------------------------------------------
+
+def test_an_xml_document_that_is_neither_urdf_nor_rdf_is_bad_description(client, auth, knowledge_base):
+    response = upload_robot(client, auth, b"<?xml version='1.0'?><html><body/></html>", name="page.xml")
+    refused(response, 400, "bad_description", "<html>")
+    with pytest.raises(BadInput) as caught:
+        description_format(b"<?xml version='1.0'?>")
+    assert caught.value.code == "bad_description"
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_a_urdf_joint_of_an_unknown_type_is_bad_urdf(client, auth, knowledge_base):
+    urdf = DEMO_URDF.replace('type="fixed"', 'type="hinge"', 1).encode()
+    refused(upload_robot(client, auth, urdf), 400, "bad_urdf", "'hinge'")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_rdf_that_describes_no_robot_is_bad_srdl(client, auth, knowledge_base):
+    turtle = b"@prefix ex: <http://example.org/> .\nex:chair a ex:Furniture .\n"
+    refused(upload_robot(client, auth, turtle, name="chair.ttl"), 400, "bad_srdl", "UrdfLink")
+    assert knowledge_base.store.graph_names() == []
+
+
+def test_a_joint_without_a_pose_on_the_chain_is_joint_without_pose():
+    model = read_urdf(MOBILE)
+    joint = model.chain("base_laser_link")[-1]
+    joint.origin = None
+    with pytest.raises(BadInput) as caught:
+        link_pose(model, "base_laser_link", {})
+    assert caught.value.code == "joint_without_pose"
+    assert repr(joint.name) in caught.value.message
+
+
+# -- map requests ----------------------------------------------------------------------
+
+def test_a_field_of_the_wrong_type_is_bad_field(stocked):
+    refused(request_maps(stocked, environment=5, robot="rover"), 400, "bad_field", "environment must be a string")
+
+
+def test_an_environment_query_that_binds_no_environment_is_bad_environment_query(stocked):
+    response = request_maps(stocked, environment_query="ASK { ?s ?p ?o }", robot="rover")
+    refused(response, 400, "bad_environment_query", "?environment")
+
+
+def test_an_environment_query_matching_two_is_ambiguous_and_none_is_no_environment(stocked, auth, room_bt):
+    assert upload_environment(stocked, auth, room_bt, uid="room2").status_code == 201
+    query = ("PREFIX re: <http://www.roboearth.org/kb/mapservice#> "
+             "SELECT ?environment WHERE { ?environment a re:Environment }")
+    error = refused(request_maps(stocked, environment_query=query, robot="rover"), 409,
+                    "ambiguous_environment", "room, room2")
+    assert error["details"] == {"matched": ["room", "room2"]}
+    none = query.replace("}", '. ?environment re:uid "none" }')
+    refused(request_maps(stocked, environment_query=none, robot="rover"), 409, "no_environment", "no environment")
+
+
+def test_an_environment_without_an_octomap_is_no_octomap(client, auth, knowledge_base):
+    description = b"@prefix ex: <http://example.org/> .\nex:ward a ex:Room .\n"
+    response = client.post("/api/environments", headers=auth, content_type="multipart/form-data",
+                           data={"uid": "ward", "description": (io.BytesIO(description), "ward.ttl")})
+    assert response.status_code == 201, response.get_json()
+    assert upload_robot(client, auth, DEMO_URDF.encode()).status_code == 201
+    before = sorted(knowledge_base.store.graph_names())
+    error = refused(request_maps(client, environment="ward", robot="rover"), 409, "no_octomap", "'ward'")
+    assert "/api/environments/ward/octomaps" in error["message"]
+    assert sorted(knowledge_base.store.graph_names()) == before
+
+
+def test_an_octomap_without_leaves_is_empty_octomap(client, auth):
+    nothing = np.zeros((2, 2, 2), bool)
+    empty = write_bt(octomap_from_voxels(nothing, nothing, 0.05, (0, 0, 0)))
+    assert upload_environment(client, auth, empty).status_code == 201
+    assert upload_robot(client, auth, DEMO_URDF.encode()).status_code == 201
+    refused(request_maps(client, environment="room", robot="rover"), 400, "empty_octomap", "no leaves")
+
+
+def test_a_laser_the_robot_does_not_have_is_unknown_laser(stocked):
+    response = request_maps(stocked, environment="room", robot="rover", laser="no_such_scanner")
+    refused(response, 400, "unknown_laser", "'no_such_scanner'", "base_laser_link")
+
+
+def test_a_ground_clearance_above_the_robot_is_empty_band(tmp_path, room_bt):
+    settings = Settings.load({"data": str(tmp_path / "data"), "ground_clearance": 1.5}, environ={})
+    knowledge_base = KnowledgeBase(settings, in_memory=True)
+    try:
+        client = create_app({"KNOWLEDGE_BASE": knowledge_base, "TESTING": True}).test_client()
+        auth = {"Authorization": f"Bearer {knowledge_base.tokens.create('t')}"}
+        assert upload_environment(client, auth, room_bt).status_code == 201
+        assert upload_robot(client, auth, DEMO_URDF.encode()).status_code == 201
+        refused(request_maps(client, environment="room", robot="rover"), 400, "empty_band", "ground clearance 1.5")
+    finally:
+        knowledge_base.close()
+
+
+def test_a_band_upside_down_is_bad_input_naming_both_bounds():
+    with pytest.raises(BadInput) as caught:
+        band_layers(1.0, 0.5, 0.05)
+    assert caught.value.code == "bad_input"
+    assert caught.value.message == "min_z must be below max_z, got min_z=1.0, max_z=0.5"
+
+
+def test_a_body_that_is_not_json_is_bad_json(stocked):
+    response = stocked.post("/api/map-requests", data=b"{not json", content_type="application/json")
+    refused(response, 400, "bad_json", "JSON")
+
+
+# -- stored data, settings, tokens, the store ------------------------------------------
+
+def test_a_damaged_stored_file_is_corrupt_data(stocked, knowledge_base):
+    answer = request_maps(stocked, environment="room", robot="rover").get_json()
+    localization = next(entry for entry in answer["maps"] if entry["kind"] == "localization")
+    sha = localization["files"]["png"]["sha256"]
+    path = knowledge_base.blobs.path(sha)
+    path.write_bytes(path.read_bytes()[:-1] + b"\x00")
+    refused(stocked.get(localization["links"]["png"]), 500, "corrupt_data", sha)
+    with pytest.raises(CorruptData) as caught:
+        knowledge_base.blobs.get(sha)
+    assert caught.value.code == "corrupt_data"
+
+
+def test_an_unreadable_token_file_is_bad_token_file(client, knowledge_base, room_bt, token):
+    knowledge_base.tokens.path.write_text("{ half a json")
+    refused(upload_environment(client, {"Authorization": f"Bearer {token}"}, room_bt), 500, "bad_token_file",
+            "tokens.json")
+
+
+def test_a_token_name_taken_twice_is_token_exists(knowledge_base):
+    knowledge_base.tokens.create("robot-1")
+    with pytest.raises(Conflict) as caught:
+        knowledge_base.tokens.create("robot-1")
+    assert caught.value.code == "token_exists" and "'robot-1'" in caught.value.message
+
+
+def test_settings_name_a_bad_value_and_an_unknown_name():
+    with pytest.raises(BadInput) as caught:
+        Settings.load(environ={"ROBOEARTH_QUERY_TIME_LIMIT": "soon"})
+    assert caught.value.code == "bad_setting" and "ROBOEARTH_QUERY_TIME_LIMIT='soon'" in caught.value.message
+    with pytest.raises(BadInput) as caught:
+        Settings.load({"colour": "red"}, environ={})
+    assert caught.value.code == "unknown_setting" and "'colour'" in caught.value.message
+
+
+def test_a_store_another_handle_holds_is_store_unavailable(tmp_path):
+    settings = Settings.load({"data": str(tmp_path / "data")}, environ={})
+    holder = KnowledgeBase(settings)
+    try:
+        with pytest.raises(RoboEarthError) as caught:
+            KnowledgeBase(settings)
+        assert caught.value.code == "store_unavailable" and caught.value.status == 500
+        assert str(tmp_path / "data" / "store") in caught.value.message
+    finally:
+        holder.close()
+
+
+def test_an_unexpected_failure_is_internal_error_without_its_details(knowledge_base, monkeypatch):
+    import server.api
+
+    def broken(_):
+        raise RuntimeError("secret detail of the failure")
+
+    monkeypatch.setattr(server.api, "list_environments", broken)
+    client = create_app({"KNOWLEDGE_BASE": knowledge_base}).test_client()
+    error = refused(client.get("/api/environments"), 500, "internal_error", "server log")
+    assert "secret" not in error["message"]
