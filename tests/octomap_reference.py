@@ -97,16 +97,26 @@ def reference_map(leaves: ReferenceLeaves, first_layer: int, last_layer: int,
 
 
 def map_server_cells(yaml_bytes: bytes, image_bytes: bytes) -> tuple[np.ndarray, tuple[float, float]]:
-    """Cells (row 0 = lowest y) and origin (x, y) of a map_server PGM and its YAML, read
-    the way ROS 1 ``map_server`` reads a trinary map (0 occupied, 254 free, 205 unknown:
-    any other grey level fails here), with no code of ``kb.mapping.grid``."""
+    """Cells (row 0 = lowest y) and origin (x, y) of a map_server PGM or PNG and its YAML,
+    read the way ROS 1 ``map_server`` reads a trinary map (0 occupied, 254 free, 205
+    unknown: any other grey level fails here), with no code of ``kb.mapping.grid``."""
     document = yaml.safe_load(yaml_bytes)
-    header = re.match(rb"P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(\d+)\s+(\d+)\s", image_bytes)
-    assert header is not None, "not a binary PGM"
-    width, height, maxval = (int(value) for value in header.groups())
-    assert maxval == 255
-    pixels = np.frombuffer(image_bytes[header.end():], np.uint8)
-    assert pixels.size == width * height, "the PGM's size disagrees with its header"
+    if image_bytes.startswith(b"\x89PNG"):
+        import io
+
+        from PIL import Image
+
+        image = Image.open(io.BytesIO(image_bytes))
+        assert image.mode == "L", f"a PNG map in mode {image.mode}"
+        pixels = np.asarray(image).ravel()
+        width, height = image.size
+    else:
+        header = re.match(rb"P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(\d+)\s+(\d+)\s", image_bytes)
+        assert header is not None, "not a binary PGM"
+        width, height, maxval = (int(value) for value in header.groups())
+        assert maxval == 255
+        pixels = np.frombuffer(image_bytes[header.end():], np.uint8)
+        assert pixels.size == width * height, "the PGM's size disagrees with its header"
     assert set(np.unique(pixels).tolist()) <= {0, 205, 254}, "a grey level map_savers never write"
     cells = np.select([pixels == 0, pixels == 254], [100, 0], -1).astype(np.int8)
     origin = document["origin"]

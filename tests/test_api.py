@@ -86,16 +86,19 @@ def test_an_uploaded_environment_is_listed_with_its_octomap(stocked):
     assert turtle.mimetype == "text/turtle" and b"re:Environment" in turtle.data
 
 
-@pytest.mark.parametrize("mangle", [
-    lambda data: data[: len(data) // 2],
-    lambda data: data + b"\x00trailing",
-    lambda data: b"# Octomap OcTree binary file\nid OcTree\nsize 10\nres -1\ndata\n" + data[200:],
-    lambda data: b"not an octomap at all",
+@pytest.mark.parametrize("mangle, named", [
+    (lambda data: data[: len(data) // 2], "truncated"),
+    (lambda data: data + b"\x00trailing", "9 bytes after its last node"),
+    (lambda data: b"# Octomap OcTree binary file\nid OcTree\nsize 10\nres -1\ndata\n" + data[200:],
+     "resolution must be a finite number > 0 metres, got -1.0"),
+    (lambda data: b"not an octomap at all", "not an OctoMap file"),
 ])
-def test_a_corrupted_octomap_upload_is_refused_and_nothing_is_stored(client, auth, room_bt, knowledge_base, mangle):
+def test_a_corrupted_octomap_upload_is_refused_and_nothing_is_stored(client, auth, room_bt, knowledge_base,
+                                                                     mangle, named):
     response = upload_environment(client, auth, mangle(room_bt))
     assert response.status_code == 400
-    assert response.get_json()["error"]["message"]
+    error = response.get_json()["error"]
+    assert error["code"] == "bad_octomap" and named in error["message"], error
     assert knowledge_base.store.graph_names() == []
 
 
@@ -117,6 +120,7 @@ def test_an_upload_over_the_size_limit_is_413_and_nothing_is_stored(tmp_path, ro
 def test_an_existing_uid_is_a_conflict(stocked, auth, room_bt):
     response = upload_environment(stocked, auth, room_bt)
     assert response.status_code == 409
+    assert response.get_json()["error"]["code"] == "environment_exists"
 
 
 @pytest.mark.parametrize("uid", ['x" } ; DROP ALL ; #', "../etc", "a b", ""])
@@ -200,18 +204,20 @@ def test_the_zip_unpacks_into_a_yaml_and_the_image_it_names(stocked):
     assert archive.read(document["image"]) == stocked.get(navigation["links"]["pgm"]).data
 
 
-@pytest.mark.parametrize("body, status", [
-    (b"{not json", 400),
-    (b'{"environment": "nowhere", "robot": "rover"}', 404),
-    (b'{"environment": "room", "robot": "nobody"}', 404),
-    (b'{"environment_query": "SELECT ?environment WHERE { ?environment ?p ?o } ; DROP ALL", "robot": "rover"}', 400),
-    (b'{"environment_query": "DROP ALL", "robot": "rover"}', 400),
+@pytest.mark.parametrize("body, status, code, named", [
+    (b"{not json", 400, "bad_json", "not valid JSON"),
+    (b'{"environment": "nowhere", "robot": "rover"}', 404, "not_found", "'nowhere'"),
+    (b'{"environment": "room", "robot": "nobody"}', 404, "not_found", "'nobody'"),
+    (b'{"environment_query": "SELECT ?environment WHERE { ?environment ?p ?o } ; DROP ALL", "robot": "rover"}',
+     400, "sparql_syntax", "syntax error"),
+    (b'{"environment_query": "DROP ALL", "robot": "rover"}', 400, "update_refused", "read-only"),
 ])
-def test_bad_map_requests_get_the_right_status(stocked, knowledge_base, body, status):
+def test_bad_map_requests_get_the_right_status(stocked, knowledge_base, body, status, code, named):
     before = sorted(knowledge_base.store.graph_names())
     response = stocked.post("/api/map-requests", data=body, content_type="application/json")
     assert response.status_code == status
-    assert response.get_json()["error"]["code"]
+    error = response.get_json()["error"]
+    assert error["code"] == code and named in error["message"], error
     assert sorted(knowledge_base.store.graph_names()) == before
 
 

@@ -12,41 +12,45 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from kb.mapping.grid import localization_map, navigation_map, read_map_server
-from kb.mapping.octomap import read_octomap
 from server.cli import main
 from tests.conftest import REPOSITORY, shared_file
+from tests.octomap_reference import assert_same_map, map_server_cells, octomap_leaves, reference_map
 
 
 def run(*args: str):
     return CliRunner().invoke(main, ["extract", *args])
 
 
+def counts(cells: np.ndarray) -> str:
+    return (f"occupied {int((cells == 100).sum())}, free {int((cells == 0).sum())}, "
+            f"unknown {int((cells == -1).sum())}")
+
+
 def test_localization_map_files_and_summary(tmp_path):
     octomap = shared_file("octomaps/geb079.bt")
     result = run(str(octomap), "--height", "0.3", "-o", str(tmp_path / "geb"))
     assert result.exit_code == 0, result.output
-    expected = localization_map(read_octomap(octomap.read_bytes()), 0.3)
-    counts = expected.counts()
-    assert f"{expected.cols} x {expected.rows} cells" in result.output
-    assert (f"occupied {counts['occupied']}, free {counts['free']}, "
-            f"unknown {counts['unknown']}") in result.output
+    expected = reference_map(octomap_leaves(octomap), 3, 3)  # 0.3 m / 0.08 m = 3.75: layer 3
+    rows, cols = expected[0].shape
+    assert f"{cols} x {rows} cells" in result.output
+    assert counts(expected[0]) in result.output
     assert str(tmp_path / "geb.pgm") in result.output
     meta = (tmp_path / "geb.yaml").read_bytes()
     assert yaml.safe_load(meta)["image"] == "geb.pgm"
-    again = read_map_server(meta, (tmp_path / "geb.pgm").read_bytes())
-    np.testing.assert_array_equal(again.cells, expected.cells)
+    assert_same_map(map_server_cells(meta, (tmp_path / "geb.pgm").read_bytes()), expected)
 
 
 def test_navigation_map_as_png_with_threshold(tmp_path):
     octomap = shared_file("octomaps/velma_map.ot")
     result = run(str(octomap), "--min-z", "0.05", "--max-z", "1.5", "--format", "png",
-                 "--threshold", "0.7", "-o", str(tmp_path / "velma"))
+                 "--threshold", "0.1", "-o", str(tmp_path / "velma"))
     assert result.exit_code == 0, result.output
-    expected = navigation_map(read_octomap(octomap.read_bytes()), 0.05, 1.5, threshold=0.7)
-    again = read_map_server((tmp_path / "velma.yaml").read_bytes(),
-                            (tmp_path / "velma.png").read_bytes())
-    np.testing.assert_array_equal(again.cells, expected.cells)
+    # [0.05, 1.5) at 0.04 m: layers floor(1.25) = 1 through ceil(37.5) - 1 = 37. The
+    # file's leaves are at p = 0.119 or 0.971: at 0.1 the free ones count as occupied too.
+    expected = reference_map(octomap_leaves(octomap), 1, 37, threshold=0.1)
+    assert (expected[0] != reference_map(octomap_leaves(octomap), 1, 37)[0]).any()
+    assert_same_map(map_server_cells((tmp_path / "velma.yaml").read_bytes(),
+                                     (tmp_path / "velma.png").read_bytes()), expected)
 
 
 def test_both_maps_default_names_in_the_current_directory(tmp_path, monkeypatch):
@@ -62,11 +66,12 @@ def test_both_maps_default_names_in_the_current_directory(tmp_path, monkeypatch)
 
 def test_threshold_defaults_to_the_setting(tmp_path, monkeypatch):
     octomap = shared_file("octomaps/velma_map.ot")
-    monkeypatch.setenv("ROBOEARTH_OCCUPANCY_THRESHOLD", "0.9")
+    monkeypatch.setenv("ROBOEARTH_OCCUPANCY_THRESHOLD", "0.98")
     result = run(str(octomap), "--height", "0.3", "-o", str(tmp_path / "m"))
     assert result.exit_code == 0, result.output
-    expected = localization_map(read_octomap(octomap.read_bytes()), 0.3, threshold=0.9)
-    assert f"occupied {expected.counts()['occupied']}," in result.output
+    cells, _ = reference_map(octomap_leaves(octomap), 7, 7, threshold=0.98)  # 0.3 m / 0.04 m = 7.5
+    assert counts(cells) in result.output
+    assert counts(cells) != counts(reference_map(octomap_leaves(octomap), 7, 7)[0])  # no leaf is at 0.98
 
 
 @pytest.mark.parametrize(("args", "message"), [

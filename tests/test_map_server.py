@@ -84,9 +84,11 @@ def test_map_server_loads_our_files_back_cell_for_cell_with_margin(image_format,
 
 def test_yaml_has_the_map_server_keys():
     meta = yaml.safe_load(to_yaml(sample_grid(), "map.pgm"))
+    # 0.65 and 0.1: pixel 0 (occ 1.0) above the first, 254 (occ 0.004) below the second,
+    # 205 (occ 0.196) between them, each with a margin, for ROS 1's > / < and nav2's alike.
     assert meta == {"image": "map.pgm", "mode": "trinary", "resolution": 0.05,
                     "origin": [-1.25, 3.5, 0.0], "negate": 0,
-                    "occupied_thresh": meta["occupied_thresh"], "free_thresh": meta["free_thresh"]}
+                    "occupied_thresh": 0.65, "free_thresh": 0.1}
     for pixel in (0, 254, 205):  # our pixels, against both thresholds
         occ = (255 - pixel) / 255
         assert abs(occ - meta["occupied_thresh"]) >= MARGIN

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rdflib import URIRef
 
 from kb.errors import BadInput, Conflict, NotFound, PayloadTooLarge
 from kb.robot.kinematics import link_pose
@@ -229,12 +228,14 @@ def test_reregistering_replaces_only_when_asked(knowledge_base):
 
 def test_to_json_is_designs_object():
     info = robot_info(read_urdf(MOBILE))
+    # The body's box, 0.4 x 0.4 x 0.2 centred 0.15 m up, spans z 0.05 .. 0.25; the mast's
+    # 0.1 m cube at 1.0 m reaches 1.05 m; the root frame, on the floor, is the bottom.
     assert info.to_json() == {
-        "robot": info.robot,
-        "laser": {"link": "base_laser_link", "iri": info.laser.iri, "height": 0.25},
-        "bounding_box": {"min": list(info.bounding_box_min), "max": list(info.bounding_box_max)},
+        "robot": "http://knowrob.org/kb/mobile.owl#mobile_robot1",
+        "laser": {"link": "base_laser_link", "iri": "http://knowrob.org/kb/mobile.owl#mobile_base_laser_link",
+                  "height": pytest.approx(0.25)},
+        "bounding_box": {"min": pytest.approx([-0.2, -0.2, 0.0]), "max": pytest.approx([0.2, 0.2, 1.05])},
     }
-    assert URIRef(info.robot) and info.laser.iri.endswith("mobile_base_laser_link")
 
 
 def test_knowrob_srdl_without_axes_cannot_move_joints():

@@ -198,21 +198,12 @@ def test_every_kind_of_write_makes_the_kept_answers_stale(stocked, write):
 
 def test_the_navigation_map_shows_the_table_top_the_laser_cannot_see(stocked):
     maps = by_kind(ask(stocked, environment="room", robot="rover"))
-    localization = read_map(stocked, maps["localization"]["id"])
-    navigation = read_map(stocked, maps["navigation"]["id"])
-    from kb.mapping.grid import read_map_server
-
-    def grid(record):
-        yaml_bytes, _ = map_file(stocked, record, "yaml")
-        image, _ = map_file(stocked, record, "pgm")
-        return read_map_server(yaml_bytes, image)
-
-    local, nav = grid(localization), grid(navigation)
+    (local, origin), (nav, _) = (stored_map(stocked, maps[kind]["id"]) for kind in ("localization", "navigation"))
     # The table top spans x 5.0–6.2, y 2.0–2.8; its middle has no leg.
-    column = int(round((5.6 - local.origin[0]) / local.resolution))
-    row = int(round((2.4 - local.origin[1]) / local.resolution))
-    assert local.cells[row, column] == 0
-    assert nav.cells[row, column] == 100
+    column = round((5.6 - origin[0]) / 0.05)
+    row = round((2.4 - origin[1]) / 0.05)
+    assert local[row, column] == 0
+    assert nav[row, column] == 100
 
 
 def test_a_robot_whose_laser_is_in_the_same_voxel_layer_gets_the_same_localization_map(stocked):

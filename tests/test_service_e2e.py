@@ -10,6 +10,7 @@ import time
 import pytest
 
 from tests.conftest import shared_file
+from tests.octomap_reference import assert_same_map, map_server_cells, octomap_leaves, reference_map
 from tests.service_client import ServiceServer, cli, multipart
 from tests.robots_for_tests import mobile_robot_urdf
 
@@ -44,16 +45,16 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
         assert first["laser"]["height"] == pytest.approx(0.303, abs=1e-6)
         assert maps["localization"]["generated"] and maps["navigation"]["generated"]
 
-        # The same maps as `roboearth extract` makes for the same parameters.
-        local_pgm = server.get(maps["localization"]["links"]["pgm"])
-        cli("extract", str(shared_file("octomaps/geb079.bt")), "--height", "0.303",
-            "-o", str(tmp_path / "local"))
-        assert (tmp_path / "local.pgm").read_bytes() == local_pgm
-        band = maps["navigation"]["parameters"]
-        nav_pgm = server.get(maps["navigation"]["links"]["pgm"])
-        cli("extract", str(shared_file("octomaps/geb079.bt")), "--min-z", repr(band["min_z"]),
-            "--max-z", repr(band["max_z"]), "-o", str(tmp_path / "nav"))
-        assert (tmp_path / "nav.pgm").read_bytes() == nav_pgm
+        # The maps octomap itself gives (pyoctomap), over layers worked out by hand at
+        # 0.08 m: the laser at 0.303 m is layer 3; the PR2's body (KnowRob's PR2.owl, z
+        # from -0.005 m to 1.464078 m) from 0.045 m with 0.05 m of clearance: layers
+        # floor(0.5625) = 0 through ceil(18.3) - 1 = 18.
+        leaves = octomap_leaves(shared_file("octomaps/geb079.bt"))
+        assert (maps["navigation"]["parameters"]["first_layer"], maps["navigation"]["parameters"]["last_layer"]) == (0, 18)
+        for kind, first, last in (("localization", 3, 3), ("navigation", 0, 18)):
+            links = maps[kind]["links"]
+            assert_same_map(map_server_cells(server.get(links["yaml"]), server.get(links["pgm"])),
+                            reference_map(leaves, first, last))
 
         status, again = server.json("POST", "/api/map-requests", {"environment": "geb079", "robot": "pr2"})
         assert [entry["generated"] for entry in again["maps"]] == [False] * len(again["maps"])
@@ -69,6 +70,10 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
         assert second_maps["localization"]["generated"] is False
         assert second_maps["navigation"]["id"] != maps["navigation"]["id"]
         assert second_maps["navigation"]["generated"] is True
+        # Its body, 0 m to 1.2 m: layers 0 through ceil(15) - 1 = 14.
+        links = second_maps["navigation"]["links"]
+        assert_same_map(map_server_cells(server.get(links["yaml"]), server.get(links["pgm"])),
+                        reference_map(leaves, 0, 14))
 
     with ServiceServer(data) as server:
         status, after = server.json("POST", "/api/map-requests", {"environment": "geb079", "robot": "lower"})

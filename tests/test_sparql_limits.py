@@ -19,6 +19,7 @@ import urllib.request
 import pytest
 from rdflib import Literal, URIRef
 
+from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError
 from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.knowledge import KnowledgeBase
 from kb.sparql.workers import QueryJob, QueryWorkerPool
@@ -172,7 +173,7 @@ def test_the_pool_kills_a_runaway_replaces_it_and_closes_cleanly(tmp_path):
         pool = knowledge_base._worker_pool()
         (first,) = pool.worker_pids()
         started = time.monotonic()
-        with pytest.raises(Exception) as raised:
+        with pytest.raises(QueryTimeout) as raised:
             knowledge_base.public_answer(ENDLESS)
         assert raised.value.code == "query_timeout"
         assert time.monotonic() - started < 1.0 + 1.0
@@ -198,7 +199,7 @@ def test_a_pool_refuses_work_after_close(tmp_path):
     finally:
         pool.close()
         knowledge_base.close()
-    with pytest.raises(Exception) as raised:
+    with pytest.raises(RoboEarthError) as raised:
         pool.answer(job)
     assert raised.value.code == "closed"
 
@@ -213,7 +214,7 @@ def test_a_query_that_hoards_memory_is_stopped(tmp_path):
     try:
         assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
         started = time.monotonic()
-        with pytest.raises(Exception) as raised:
+        with pytest.raises(QueryTooLarge) as raised:
             knowledge_base.public_answer(hoarder)
         assert raised.value.code == "query_memory_limit" and raised.value.status == 503
         assert time.monotonic() - started < 10

@@ -15,6 +15,7 @@ from urllib.parse import quote
 import pytest
 from rdflib import RDF, Graph, Literal, URIRef
 
+from kb.errors import NotAcceptable
 from kb.knowledge import KnowledgeBase
 from kb.sparql.results import negotiate
 from kb.settings import Settings
@@ -431,9 +432,9 @@ def test_negotiate_picks_per_kind_and_refuses_only_when_nothing_fits():
     assert negotiate("text/turtle") == {"solutions": None, "graph": "turtle"}
     assert negotiate("application/xml") == {"solutions": "xml", "graph": "rdfxml"}
     assert negotiate("application/sparql-results+json;q=0, */*;q=0.1")["solutions"] == "xml"
-    with pytest.raises(Exception) as raised:
+    with pytest.raises(NotAcceptable) as raised:
         negotiate("image/png, text/html")
-    assert raised.value.status == 406
+    assert raised.value.status == 406 and raised.value.code == "not_acceptable"
 
 
 @pytest.mark.parametrize("text, service, dataset", [

@@ -54,7 +54,7 @@ def test_failure_while_replacing_keeps_the_old_graph():
 def test_a_failing_update_changes_nothing():
     store = OxigraphStore()
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
-    with pytest.raises(Exception):
+    with pytest.raises(RuntimeError, match="absent> does not exist"):  # pyoxigraph's own error
         # The second operation fails (no such graph), so the first must not stick.
         store.update(f"DROP GRAPH <{G}> ; DROP GRAPH <http://example.org/absent>")
     assert labels(store) == ["old"]
