@@ -36,7 +36,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 from tests.live_server import descendants, free_port, rss_mib, running_server, wait_until_up  # noqa: E402
-from tests.sparql_data import seed  # noqa: E402
+from rdflib import Literal, URIRef  # noqa: E402
+from rdflib.namespace import PROV, RDF, RDFS, XSD  # noqa: E402
+
+from kb.vocab import RE, ROBOEARTH, SRDL2_COMP  # noqa: E402
 
 MAPS = 10_000
 OXIGRAPH = Path(sys.executable).with_name("oxigraph")
@@ -44,10 +47,79 @@ OXIGRAPH = Path(sys.executable).with_name("oxigraph")
 SHORT = ("PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n"
          "PREFIX roboearth: <http://www.roboearth.org/kb/roboearth.owl#>\n"
          "SELECT ?kind ?height ?environment ?file WHERE { GRAPH <http://localhost:5000/kb/maps/%s> {\n"
-         "  ?map re:mapKind ?kind ; re:height ?height ; re:forEnvironment ?environment ;\n"
+         "  ?map re:mapKind ?kind ; re:minHeight ?height ; re:forEnvironment ?environment ;\n"
          "       roboearth:linkToMapFile ?file } }")
 RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
 ACCEPT = {"Accept": "application/sparql-results+json"}
+
+
+# -- the data: graphs shaped as the service stores them, written straight into the store,
+# since making 10,000 maps through map requests would take the benchmark's whole budget.
+
+ENVIRONMENTS = {"kitchen": "TUM kitchen", "lab": "Robot lab", "hospital-ward": "Hospital ward 3"}
+ROBOTS = {"pr2": "PR2", "amigo": "AMIGO"}
+
+
+def environment_graph(knowledge_base: KnowledgeBase, uid: str, label: str) -> tuple[str, list]:
+    iri = knowledge_base.iri("environments", uid)
+    node = URIRef(iri)
+    return iri, [
+        (node, RDF.type, RE.Environment),
+        (node, RE.uid, Literal(uid)),
+        (node, RDFS.label, Literal(label, lang="en")),
+        (node, RE.floorHeight, Literal(0.0, datatype=XSD.double)),
+        (node, RE.currentOctoMap, URIRef(knowledge_base.iri("maps", f"octomap-{uid}"))),
+    ]
+
+
+def robot_graph(knowledge_base: KnowledgeBase, uid: str, label: str) -> tuple[str, list]:
+    iri = knowledge_base.iri("robots", uid)
+    node = URIRef(iri)
+    individual = URIRef(f"http://knowrob.org/kb/{uid}.owl#{uid}_robot1")
+    laser = URIRef(f"http://knowrob.org/kb/{uid}.owl#{uid}_base_laser")
+    return iri, [
+        (node, RDF.type, RE.Robot),
+        (node, RE.uid, Literal(uid)),
+        (node, RDFS.label, Literal(label)),
+        (node, RE.describes, individual),
+        (individual, RDF.type, SRDL2_COMP.Robot),
+        (individual, SRDL2_COMP.subComponent, laser),
+        (laser, RDF.type, SRDL2_COMP.LaserScanner),
+    ]
+
+
+_MAP_CLASSES = {"localization": RE.LocalizationMap, "navigation": RE.NavigationMap,
+                "octomap": ROBOEARTH.OctoMap}
+
+
+def map_graph(knowledge_base: KnowledgeBase, map_id: str, environment_uid: str,
+              kind: str, height: float) -> tuple[str, list]:
+    iri = knowledge_base.iri("maps", map_id)
+    node = URIRef(iri)
+    environment = URIRef(knowledge_base.iri("environments", environment_uid))
+    return iri, [
+        (node, RDF.type, _MAP_CLASSES[kind]),
+        (node, RE.mapKind, Literal(kind)),
+        (node, RE.forEnvironment, environment),
+        (node, RE.minHeight, Literal(height, datatype=XSD.double)),
+        (node, RE.resolution, Literal(0.05, datatype=XSD.double)),
+        (node, PROV.wasDerivedFrom, URIRef(knowledge_base.iri("maps", f"octomap-{environment_uid}"))),
+        (node, ROBOEARTH.linkToMapFile, Literal(f"{map_id}.pgm")),
+    ]
+
+
+def seed(knowledge_base: KnowledgeBase, maps: int = 6) -> None:
+    """Three environments, two robots and ``maps`` maps (one graph each)."""
+    store = knowledge_base.store
+    for uid, label in ENVIRONMENTS.items():
+        store.add_to_graph(*environment_graph(knowledge_base, uid, label))
+    for uid, label in ROBOTS.items():
+        store.add_to_graph(*robot_graph(knowledge_base, uid, label))
+    environments = list(ENVIRONMENTS)
+    for number in range(maps):
+        kind = ("localization", "navigation", "octomap")[number % 3]
+        store.add_to_graph(*map_graph(knowledge_base, f"map-{number:05d}",
+                                      environments[number % len(environments)], kind, 0.1 * (number % 20)))
 
 
 def prepare(data: Path) -> Path:
