@@ -33,13 +33,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from kb.knowledge import KnowledgeBase  # noqa: E402
-from kb.settings import Settings  # noqa: E402
-from tests.live_server import descendants, free_port, rss_mib, running_server, wait_until_up  # noqa: E402
 from rdflib import Literal, URIRef  # noqa: E402
 from rdflib.namespace import PROV, RDF, RDFS, XSD  # noqa: E402
 
+from kb.knowledge import KnowledgeBase  # noqa: E402
+from kb.settings import Settings  # noqa: E402
 from kb.vocab import RE, ROBOEARTH, SRDL2_COMP  # noqa: E402
+from tests.live_server import descendants, free_port, rss_mib, running_server, wait_until_up  # noqa: E402
 
 MAPS = 10_000
 OXIGRAPH = Path(sys.executable).with_name("oxigraph")
