@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import owlrl
 import pytest
-from rdflib import BNode, Literal, URIRef
-from rdflib.namespace import OWL, RDF, XSD
+from rdflib import BNode, Graph, Literal, URIRef
+from rdflib.namespace import OWL, RDF, RDFS, XSD
 
-from kb.robot.reasoning import closure, useful_inferences
+from kb.robot.reasoning import closure, srdl_axioms, useful_inferences
 from kb.robot.description import read_robot_description
 from kb.robot.urdf import read_urdf
 from kb.vocab import SRDL2_COMP
@@ -32,9 +33,19 @@ def test_reasonable_and_owlrl_agree(description):
         path = shared_file("urdf/turtlebot3_burger.urdf")
         triples = read_robot_description(path.read_bytes()).srdl
     fast = closure(triples)
-    reference = closure(triples, reasoner="owlrl")
-    assert _used(fast) == _used(reference)
-    assert set(fast) == set(reference)
+    # The reference: owlrl over everything (literals included), with none of the
+    # module's own filtering; of its closure, the new facts the service reads about the
+    # description's own IRIs (chain links, and types outside OWL/RDF(S)).
+    graph = Graph()
+    graph.addN((s, p, o, graph) for s, p, o in list(triples) + list(srdl_axioms()))
+    owlrl.DeductiveClosure(owlrl.OWLRL_Semantics).expand(graph)
+    asserted = set(triples)
+    own = {s for s, _, _ in triples if isinstance(s, URIRef)}
+    reference = {(s, p, o) for s, p, o in graph - asserted if s in own and p in USED_PREDICATES
+                 and not (p == RDF.type and str(o).startswith((str(OWL), str(RDFS), str(RDF))))}
+    assert _used(fast) == reference
+    # And owlrl, through the same filter as the service's reasoner, agrees on every fact.
+    assert set(fast) == set(closure(triples, reasoner="owlrl"))
     # The walking the chain query relies on: the root reaches the laser through the closure.
     assert any(p == SRDL2_COMP.successorInKinematicChain for _, p, _ in fast)
 
