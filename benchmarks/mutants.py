@@ -8,8 +8,9 @@ For every mutant of :data:`MUTANTS` the working tree (uncommitted changes includ
 without ``.git`` and caches) is copied to a temporary directory, the mutant's textual
 edits are applied there (each edit's old text must occur exactly once, or the mutant is
 reported ``stale``: the code it targets has moved and the list needs updating), and the
-mutant's test files run with ``pytest -x`` against the copy. A mutant is *killed* when a
-test fails, *survives* when all pass. The summary lists the survivors; the command exits
+mutant's test files run with ``pytest -x`` against the copy (reading the real shared files,
+``ROBOEARTH_REQUIRE_SHARED=1``). A mutant is *killed* when a test fails, *survives* when
+all pass. The summary lists the survivors; the command exits
 1 when any mutant survives or is stale.
 
 The list holds the three bugs issue 10 found passing the suite, the six the suite caught
@@ -77,7 +78,7 @@ MUTANTS: tuple[Mutant, ...] = (
            ("tests/test_service.py",)),
     Mutant("a new lock per call", "kb/service/requests.py",
            (("return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]", "return threading.Lock()"),),
-           ("tests/test_service.py",)),
+           ("tests/test_service.py", "tests/test_concurrency_http.py")),
     # -- more of the same families
     Mutant("the ground clearance ignored", "kb/service/requests.py",
            (("bottom = floor + info.bounding_box_min[2] + self.kb.settings.ground_clearance",
@@ -127,6 +128,28 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("the upload size limit off by one", "kb/service/environments.py",
            (("if len(data) > limit:", "if len(data) > limit + 1:"),),
            ("tests/test_api.py", "tests/test_error_codes.py")),
+    Mutant("uploaded maps left out of map answers", "kb/service/requests.py",
+           (("ATTACHED_KINDS = (\"occupancy\", \"semantic\")", "ATTACHED_KINDS = (\"semantic\",)"),),
+           ("tests/test_service.py",)),
+    Mutant("joint positions ignored (the registered shape used)", "kb/service/requests.py",
+           (("if request.laser is None and not request.joint_positions:", "if request.laser is None:"),),
+           ("tests/test_service.py",)),
+    Mutant("an environment's floor height stored as 0", "kb/service/environments.py",
+           (("(environment, RE.floorHeight, double(height)),", "(environment, RE.floorHeight, double(0.0)),"),),
+           ("tests/test_service.py",)),
+    Mutant("an environment without an OctoMap not refused", "kb/service/requests.py",
+           (("if facts[\"octomap\"] is None:", "if False:"),),
+           ("tests/test_service.py", "tests/test_error_paths.py")),
+    Mutant("uploads may speak for the service's own IRIs", "kb/knowledge.py",
+           (("kept = [triple for triple in triples if not str(triple[0]).startswith(ours)]", "kept = list(triples)"),),
+           ("tests/test_api.py",)),
+    Mutant("the knowledge base's own update check removed", "kb/knowledge.py",
+           (("        if looks_like_update(text):\n            raise BadInput(\"SPARQL Update is not allowed here",
+             "        if False:\n            raise BadInput(\"SPARQL Update is not allowed here"),),
+           ("tests/test_sparql_protocol.py", "tests/test_api.py", "tests/test_store.py")),
+    Mutant("inferred joint types dropped", "kb/robot/reasoning.py",
+           (("(p == RDF.type and not str(o).startswith(SCHEMA_NAMESPACES)", "(False"),),
+           ("tests/test_reasoning.py",)),
     Mutant("a revoked token accepted", "kb/tokens.py",
            (("                if entry[\"revoked\"]:\n", "                if False:\n"),),
            ("tests/test_api.py",)),
@@ -150,8 +173,15 @@ def apply(mutant: Mutant, tree: Path) -> str | None:
     return None
 
 
+def shared_data() -> Path:
+    """The real files the tests read (``tests.conftest.shared_data_dir``): the copy lives
+    elsewhere, so its tests are pointed at them, and required, never skipped."""
+    return Path(os.environ.get("ROBOEARTH_SHARED_DATA", REPOSITORY.parent / "shared" / "data"))
+
+
 def run_tests(mutant: Mutant, tree: Path, timeout: float) -> tuple[str, float, str]:
-    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1"}
+    env = {**os.environ, "PYTHONPATH": str(tree), "PYTHONDONTWRITEBYTECODE": "1",
+           "ROBOEARTH_SHARED_DATA": str(shared_data()), "ROBOEARTH_REQUIRE_SHARED": "1"}
     env.pop("NUMBA_CACHE_DIR", None)
     started = time.monotonic()
     try:
@@ -182,6 +212,8 @@ def main() -> int:
         for mutant in chosen:
             print(f"{mutant.name}: {mutant.file}; {' '.join(mutant.tests)}")
         return 0
+    if not shared_data().is_dir():
+        parser.error(f"the shared data folder {shared_data()} is missing; set ROBOEARTH_SHARED_DATA")
     survivors, stale = [], []
     for number, mutant in enumerate(chosen, 1):
         with tempfile.TemporaryDirectory(prefix="roboearth-mutant-") as folder:

@@ -240,12 +240,17 @@ def test_concurrent_identical_requests_make_one_generation(stocked):
 
 
 def test_joint_positions_change_the_navigation_band(stocked):
-    low = by_kind(ask(stocked, environment="room", robot="rover"))
+    ask(stocked, environment="room", robot="rover")  # makes the maps
+    low = by_kind(ask(stocked, environment="room", robot="rover"))  # answered afresh, and kept
     raised = by_kind(ask(stocked, environment="room", robot="rover", joint_positions={"tray_lift_joint": 0.3}))
     assert raised["localization"]["id"] == low["localization"]["id"]
     assert raised["navigation"]["parameters"]["last_layer"] > low["navigation"]["parameters"]["last_layer"]
-    with pytest.raises(BadInput):
+    again = by_kind(ask(stocked, environment="room", robot="rover", joint_positions={"tray_lift_joint": 0.3}))
+    assert again["navigation"]["id"] == raised["navigation"]["id"] and again["navigation"]["generated"] is False
+    assert by_kind(ask(stocked, environment="room", robot="rover"))["navigation"]["id"] == low["navigation"]["id"]
+    with pytest.raises(BadInput) as caught:
         ask(stocked, environment="room", robot="rover", joint_positions={"tray_lift_joint": 2.0})
+    assert caught.value.code == "joint_out_of_limits" and "tray_lift_joint" in caught.value.message
 
 
 def test_an_environment_query_must_match_exactly_one(stocked, room_bt):
@@ -358,3 +363,25 @@ def test_two_concurrent_registrations_of_one_uid_store_one_and_refuse_the_other(
         thread.join()
     assert sorted(outcomes) == ["conflict"] * 3 + ["stored"]
     assert len(knowledge_base.run("environments")) == 1
+
+
+def test_a_restart_with_another_threshold_makes_maps_of_its_own_and_keeps_the_earlier_ones(tmp_path, room_bt):
+    from kb.store import OxigraphStore
+
+    store = OxigraphStore(None)
+    default, low = (KnowledgeBase(Settings.load({"data": str(tmp_path / "data"), "occupancy_threshold": threshold},
+                                                environ={}), store=store) for threshold in (0.5, 0.1))
+    try:
+        register_environment(default, "room", octomap=room_bt)
+        register_robot(default, "rover", DEMO_URDF.encode(), "rover.urdf")
+        before = by_kind(ask(default, environment="room", robot="rover"))["localization"]
+        after = by_kind(ask(low, environment="room", robot="rover"))["localization"]
+        assert after["id"] != before["id"] and after["generated"] is True
+        assert read_map(default, before["id"]).parameters["threshold"] == 0.5
+        assert read_map(low, after["id"]).parameters["threshold"] == 0.1
+        # At 0.1 the free leaves (p = 0.12 in a .bt) count as occupied too.
+        leaves = octomap_leaves(saved(tmp_path, "room.bt", room_bt))
+        assert_same_map(stored_map(default, before["id"]), reference_map(leaves, 5, 5))
+        assert_same_map(stored_map(low, after["id"]), reference_map(leaves, 5, 5, threshold=0.1))
+    finally:
+        default.close()
