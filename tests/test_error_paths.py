@@ -332,3 +332,24 @@ def test_an_unexpected_failure_is_internal_error_without_its_details(knowledge_b
     client = create_app({"KNOWLEDGE_BASE": knowledge_base}).test_client()
     error = refused(client.get("/api/environments"), 500, "internal_error", "server log")
     assert "secret" not in error["message"]
+
+
+@pytest.mark.parametrize("spare, accepted", [(0, True), (-1, False)])
+def test_the_upload_limit_admits_a_file_of_exactly_its_size(tmp_path, room_bt, spare, accepted):
+    from kb.errors import PayloadTooLarge
+    from kb.service.environments import register_environment
+
+    limit = len(room_bt) + spare
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path), "max_upload_bytes": limit}, environ={}),
+                                   in_memory=True)
+    try:
+        if accepted:
+            assert register_environment(knowledge_base, "room", octomap=room_bt)["octomap"] is not None
+        else:
+            with pytest.raises(PayloadTooLarge) as caught:
+                register_environment(knowledge_base, "room", octomap=room_bt)
+            assert caught.value.code == "payload_too_large"
+            assert f"{len(room_bt)} bytes; the limit is {limit} bytes" in caught.value.message
+            assert knowledge_base.store.graph_names() == []
+    finally:
+        knowledge_base.close()
