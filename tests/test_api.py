@@ -311,3 +311,21 @@ def test_a_description_with_relative_iris_and_no_base_keeps_its_triples(client, 
     assert response.status_code == 201, response.get_json()
     rows = knowledge_base.run("room-by-number", roomNumber="4711")
     assert [knowledge_base.uid_of(str(r["environment"]), "environments") for r in rows] == ["ward"]
+
+
+def test_a_new_octomap_revision_becomes_current_and_map_requests_follow_it(stocked, auth, knowledge_base):
+    from tests.test_service import room_with_pillar
+
+    before = {e["kind"]: e for e in request_maps(stocked, environment="room", robot="rover").get_json()["maps"]}
+    response = stocked.post("/api/environments/room/octomaps", headers=auth, content_type="multipart/form-data",
+                            data={"octomap": (io.BytesIO(room_with_pillar(pillar=True)), "pillared.bt")})
+    assert response.status_code == 201, response.get_json()
+    current = response.get_json()["octomap"]
+    assert current["id"] != before["octomap"]["id"]
+    assert stocked.get("/api/environments").get_json()[0]["octomap"] == current["id"]
+    after = {e["kind"]: e for e in request_maps(stocked, environment="room", robot="rover").get_json()["maps"]}
+    assert after["octomap"]["id"] == current["id"]
+    assert after["localization"]["id"] != before["localization"]["id"] and after["localization"]["generated"]
+    refused = stocked.post("/api/environments/nowhere/octomaps", headers=auth, content_type="multipart/form-data",
+                           data={"octomap": (io.BytesIO(room_with_pillar()), "room.bt")})
+    assert refused.status_code == 404 and refused.get_json()["error"]["code"] == "not_found"
