@@ -10,8 +10,8 @@ edits are applied there (each edit's old text must occur exactly once, or the mu
 reported ``stale``: the code it targets has moved and the list needs updating), and the
 mutant's test files run with ``pytest -x`` against the copy (reading the real shared files,
 ``ROBOEARTH_REQUIRE_SHARED=1``). A mutant is *killed* when a test fails, *survives* when
-all pass. The summary lists the survivors; the command exits
-1 when any mutant survives or is stale.
+all pass. The summary lists the survivors; the command exits 1 when any mutant survives
+(except a known equivalent, whose ``harmless`` says why it cannot be caught) or is stale.
 
 The list holds the three bugs issue 10 found passing the suite, the six the suite caught
 before it, and others of the same families (caches, revisions, layers, atomic writes,
@@ -41,6 +41,7 @@ class Mutant:
     file: str
     edits: tuple[tuple[str, str], ...]   # (old text, new text), each old text unique in the file
     tests: tuple[str, ...]               # test files (or node ids) that must catch it
+    harmless: str = ""                   # why surviving is expected, for a known equivalent mutant
 
 
 MUTANTS: tuple[Mutant, ...] = (
@@ -146,7 +147,9 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("the knowledge base's own update check removed", "kb/knowledge.py",
            (("        if looks_like_update(text):\n            raise BadInput(\"SPARQL Update is not allowed here",
              "        if False:\n            raise BadInput(\"SPARQL Update is not allowed here"),),
-           ("tests/test_sparql_protocol.py", "tests/test_api.py", "tests/test_store.py")),
+           ("tests/test_sparql_protocol.py", "tests/test_api.py", "tests/test_store.py"),
+           "equivalent: the store's answer() refuses updates with the same code and message, in the "
+           "request thread and in the query workers alike"),
     Mutant("inferred joint types dropped", "kb/robot/reasoning.py",
            (("(p == RDF.type and not str(o).startswith(SCHEMA_NAMESPACES)", "(False"),),
            ("tests/test_reasoning.py",)),
@@ -214,7 +217,7 @@ def main() -> int:
         return 0
     if not shared_data().is_dir():
         parser.error(f"the shared data folder {shared_data()} is missing; set ROBOEARTH_SHARED_DATA")
-    survivors, stale = [], []
+    survivors, stale, outcomes = [], [], {}
     for number, mutant in enumerate(chosen, 1):
         with tempfile.TemporaryDirectory(prefix="roboearth-mutant-") as folder:
             tree = Path(folder) / "tree"
@@ -225,13 +228,19 @@ def main() -> int:
                 print(f"[{number}/{len(chosen)}] STALE     {mutant.name}: {problem}", flush=True)
                 continue
             outcome, elapsed, first_failure = run_tests(mutant, tree, arguments.timeout)
-        if outcome == "SURVIVED":
+        if outcome == "SURVIVED" and mutant.harmless:
+            outcome = "harmless"
+        elif outcome == "SURVIVED":
             survivors.append(mutant.name)
+        outcomes[mutant.name] = outcome
         print(f"[{number}/{len(chosen)}] {outcome:<9} {mutant.name} ({elapsed:.0f} s) {first_failure}", flush=True)
-    print(f"\n{len(chosen)} mutants: {len(chosen) - len(survivors) - len(stale)} killed, "
-          f"{len(survivors)} survived, {len(stale)} stale")
+    equivalent = [m for m in chosen if outcomes.get(m.name) == "harmless"]
+    print(f"\n{len(chosen)} mutants: {len(chosen) - len(survivors) - len(stale) - len(equivalent)} killed, "
+          f"{len(survivors)} survived, {len(equivalent)} survived as known equivalents, {len(stale)} stale")
     for name in survivors:
         print(f"  survived: {name}")
+    for mutant in equivalent:
+        print(f"  survived, harmless: {mutant.name} ({mutant.harmless})")
     for name in stale:
         print(f"  stale: {name}")
     return 1 if survivors or stale else 0
