@@ -88,7 +88,7 @@ def test_a_query_worker_killed_under_a_query_is_query_worker_failed(tmp_path):
     try:
         assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
         (worker,) = knowledge_base._worker_pool().worker_pids()
-        killer = threading.Timer(0.5, os.kill, (worker, signal.SIGKILL))
+        killer = threading.Timer(1.0, os.kill, (worker, signal.SIGKILL))
         killer.start()
         started = time.monotonic()
         with pytest.raises(RoboEarthError) as caught:
@@ -353,3 +353,9 @@ def test_the_upload_limit_admits_a_file_of_exactly_its_size(tmp_path, room_bt, s
             assert knowledge_base.store.graph_names() == []
     finally:
         knowledge_base.close()
+
+
+def test_a_method_a_route_does_not_take_is_method_not_allowed_with_allow(client):
+    response = client.delete("/api/environments")
+    refused(response, 405, "method_not_allowed", "method")
+    assert {"GET", "POST"} <= {method.strip() for method in response.headers["Allow"].split(",")}
