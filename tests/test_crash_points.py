@@ -11,6 +11,7 @@ the same write, made again, succeeds.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -85,7 +86,7 @@ def on_disk(data) -> KnowledgeBase:
 
 def crash_while_writing(data, point: str, write: str) -> None:
     done = subprocess.run([sys.executable, "-c", CHILD, str(data), point, write], cwd=REPOSITORY,
-                          env={"PYTHONPATH": str(REPOSITORY), "PATH": "/usr/bin:/bin"},
+                          env={**os.environ, "PYTHONPATH": str(REPOSITORY)},
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == CRASHED, done.stdout + done.stderr
 
