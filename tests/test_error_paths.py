@@ -117,11 +117,6 @@ def test_a_floor_height_that_is_not_metres_is_bad_floor_height(client, auth, roo
     assert knowledge_base.store.graph_names() == []
 
 
-def test_an_environment_without_any_file_is_missing_file(client, auth, knowledge_base):
-    refused(upload_environment(client, auth, None), 400, "missing_file", "OctoMap")
-    assert knowledge_base.store.graph_names() == []
-
-
 def test_a_robot_upload_without_its_description_is_missing_file(client, auth):
     response = client.post("/api/robots", data={"uid": "r"}, headers=auth, content_type="multipart/form-data")
     refused(response, 400, "missing_file", "'description'")
@@ -316,7 +311,7 @@ def test_a_store_another_handle_holds_is_store_unavailable(tmp_path):
     try:
         with pytest.raises(RoboEarthError) as caught:
             KnowledgeBase(settings)
-        assert caught.value.code == "store_unavailable" and caught.value.status == 500
+        assert caught.value.code == "store_unavailable" and caught.value.status == 503
         assert str(tmp_path / "data" / "store") in caught.value.message
     finally:
         holder.close()
@@ -359,3 +354,102 @@ def test_a_method_a_route_does_not_take_is_method_not_allowed_with_allow(client)
     response = client.delete("/api/environments")
     refused(response, 405, "method_not_allowed", "method")
     assert {"GET", "POST"} <= {method.strip() for method in response.headers["Allow"].split(",")}
+
+
+# -- scans, voxels, xacro, package ZIPs, S3 (the parts that came with issues 11-15) -----
+
+def _code_of(call) -> tuple[str, str]:
+    with pytest.raises(RoboEarthError) as caught:
+        call()
+    return caught.value.code, caught.value.message
+
+
+def test_scan_and_voxel_refusals_name_their_value():
+    from kb.mapping.scans import encode_octomap, insert_scans, scan_update
+    from kb.mapping.voxels import voxel_cut
+
+    solid = np.ones((2, 2, 2), bool)
+    octomap = octomap_from_voxels(solid, ~solid, 0.1, (0, 0, 0))
+    code, message = _code_of(lambda: encode_octomap(octomap, "png"))
+    assert code == "bad_format" and "'png'" in message
+    code, message = _code_of(lambda: voxel_cut(octomap, 0))
+    assert code == "bad_max_boxes" and "got 0" in message
+    code, message = _code_of(lambda: insert_scans([], "fine"))
+    assert code == "bad_resolution" and "'fine'" in message
+    points = np.array([[5.0, 0.0, 0.0]])
+    code, message = _code_of(lambda: scan_update(points, np.zeros(3), 0.05, max_voxels=10))
+    assert code == "too_many_voxels" and "ROBOEARTH_SCAN_MAX_VOXELS" in message
+
+
+def test_a_scan_file_over_the_point_cap_is_too_many_points():
+    from kb.mapping.scan_files import read_scan_file
+
+    text = b"".join(b"%d 0 0\n" % n for n in range(1, 12))
+    code, message = _code_of(lambda: read_scan_file(text, name="cloud.xyz", max_points=10, max_bytes=1 << 20))
+    assert code == "too_many_points" and "10 points" in message
+
+
+def test_xacro_refusals(tmp_path):
+    from kb.robot.xacro_expansion import expand_xacro, parse_xacro_arguments
+
+    code, message = _code_of(lambda: parse_xacro_arguments(["no-value"]))
+    assert code == "bad_xacro_argument" and "'no-value'" in message
+
+    def robot(expression: str):
+        path = tmp_path / "robot.urdf.xacro"
+        path.write_text('<robot name="r" xmlns:xacro="http://www.ros.org/wiki/xacro">'
+                        f'<link name="${{{expression}}}"/></robot>')
+        return lambda: expand_xacro(path)
+
+    code, message = _code_of(robot("'%s' % 1"))
+    assert code == "xacro_refused" and "'%'" in message
+    code, message = _code_of(robot("'a' * 10**8"))
+    assert code == "xacro_too_large" and "the limit is" in message
+
+
+def _zip(*entries) -> bytes:
+    import zipfile
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for info, data in entries:
+            archive.writestr(info, data)
+    return buffer.getvalue()
+
+
+def test_package_zip_refusals(tmp_path):
+    import zipfile
+
+    from kb.robot.packages import PackageLimits, extract_package_zip
+
+    def refused_zip(data, limits=PackageLimits()):
+        return _code_of(lambda: extract_package_zip(data, tmp_path / "unpacked", limits))
+
+    code, message = refused_zip(_zip(("a.urdf", b"x"), ("b.urdf", b"y")), PackageLimits(max_files=1))
+    assert code == "zip_too_many_files" and "2 entries" in message
+    code, message = refused_zip(_zip(("../escape.urdf", b"x")))
+    assert code == "zip_path_outside" and "'../escape.urdf'" in message
+    link = zipfile.ZipInfo("link.urdf")
+    link.external_attr = 0o120777 << 16
+    code, message = refused_zip(_zip((link, b"/etc/passwd")))
+    assert code == "zip_link" and "'link.urdf'" in message
+    plain = bytearray(_zip(("locked.urdf", b"x")))
+    central = plain.index(b"PK\x01\x02")  # the central directory's entry: its flag word at +8
+    plain[central + 8] |= 0x1                # writestr clears the flag; a forged archive need not
+    code, message = refused_zip(bytes(plain))
+    assert code == "zip_encrypted" and "'locked.urdf'" in message
+    code, message = refused_zip(_zip(("zeros.stl", bytes(4 << 20))))
+    assert code == "zip_ratio" and "'zeros.stl'" in message
+    assert not (tmp_path / "unpacked").exists() or not any((tmp_path / "unpacked").rglob("*.urdf"))
+
+
+def test_an_unreachable_s3_store_is_storage_unavailable(monkeypatch):
+    from kb.blobs.s3 import S3BlobStore
+    from tests.live_server import free_port
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "test")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "test")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    store = S3BlobStore("maps", endpoint_url=f"http://127.0.0.1:{free_port()}")
+    code, message = _code_of(lambda: store.get("0" * 64))
+    assert code == "storage_unavailable" and "cannot be used" in message

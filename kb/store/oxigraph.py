@@ -225,13 +225,14 @@ class OxigraphStore:
                 result.serialize(output=lines, format=ox.QueryResultsFormat.TSV)
                 body = lines.getvalue()
                 if name != "tsv":
-                    body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
-                        format=_RESULTS_FORMATS[name])
+                    body = _in_format(lambda: ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
+                        format=_RESULTS_FORMATS[name]))
             else:
                 result.serialize(output=lines, format=ox.RdfFormat.N_TRIPLES)
                 body = lines.getvalue()
                 if name != "ntriples":
-                    body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
+                    body = _in_format(lambda: ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES),
+                                                           format=_RDF_FORMATS[name]))
         except _TooManyLines:
             raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
                            code="too_many_rows") from None
@@ -268,6 +269,16 @@ class OxigraphStore:
             return self._store.query(text, **options)
         except SyntaxError as error:
             raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
+
+
+def _in_format(convert):
+    """The answer re-written in the caller's format. A format that cannot hold it (JSON-LD
+    has no RDF 1.2 triple terms; pyoxigraph says so with an OSError) is the query's
+    problem, not the store's."""
+    try:
+        return convert()
+    except (OSError, RuntimeError, ValueError) as error:
+        raise BadInput(f"the query failed: {error}", code="query_failed") from None
 
 
 def _store_fault(error: Exception) -> StoreUnavailable:
