@@ -34,12 +34,13 @@ CRASHED = 70
 #: The child: arm the fault named by argv[2], make the write named by argv[3].
 CHILD = f"""
 import os, sys
-from kb.blobs.folder import BlobStore
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
-from kb.store.oxigraph import OxigraphStore
 
 data, point, write = sys.argv[1:4]
+knowledge_base = KnowledgeBase(Settings.load({{"data": data, "query_workers": 0}}, environ={{}}))
+# The fault is armed on whatever backends the knowledge base opened.
+blobs, store = type(knowledge_base.blobs), type(knowledge_base.store)
 
 def crash(*args, **kwargs):
     os._exit({CRASHED})
@@ -49,18 +50,17 @@ def dying_triples():
     yield
 
 if point == "blobs":
-    BlobStore.put_many = crash
+    blobs.put_many = crash
 elif point == "commit":
-    OxigraphStore.replace_graphs = crash          # replace_graph goes through it too
+    store.replace_graphs = crash          # replace_graph goes through it too
 elif point == "between-graphs":
-    original = OxigraphStore.replace_graphs
+    original = store.replace_graphs
     def torn(self, graphs):
         names = list(graphs)
         assert len(names) >= 2, names
         return original(self, {{**graphs, names[1]: dying_triples()}})
-    OxigraphStore.replace_graphs = torn
+    store.replace_graphs = torn
 
-knowledge_base = KnowledgeBase(Settings.load({{"data": data, "query_workers": 0}}, environ={{}}))
 if write == "environment":
     from kb.service.demo import demo_octomap_bytes
     from kb.service.environments import register_environment
