@@ -453,3 +453,15 @@ def test_an_unreachable_s3_store_is_storage_unavailable(monkeypatch):
     store = S3BlobStore("maps", endpoint_url=f"http://127.0.0.1:{free_port()}")
     code, message = _code_of(lambda: store.get("0" * 64))
     assert code == "storage_unavailable" and "cannot be used" in message
+
+
+def test_bounded_work_that_fails_or_finds_no_free_child_is_named():
+    from kb.bounded import BoundedRunner
+
+    runner = BoundedRunner(time_limit=30.0, memory_limit_mib=0, concurrency=1, what="the test work")
+    code, message = _code_of(lambda: runner.run(int, "not a number"))
+    assert code == "bounded_work_failed" and "ValueError" in message
+    busy = BoundedRunner(time_limit=0.2, memory_limit_mib=0, concurrency=1, what="the test work")
+    assert busy._slots.acquire()  # the one child slot taken, as a running job takes it
+    code, message = _code_of(lambda: busy.run(int, "1"))
+    assert code == "busy" and "busy with the test work" in message

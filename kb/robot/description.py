@@ -16,6 +16,7 @@ from pathlib import Path
 
 from kb.errors import BadInput, PayloadTooLarge
 from kb.robot import kinematics
+from kb.robot.limits import DescriptionLimits, check_chain_cost
 from kb.robot.model import RobotModel
 from kb.robot.packages import PackageLimits, PackageTree, extract_package_zip, is_zip
 from kb.robot.srdl import model_from_srdl, parse_srdl
@@ -127,7 +128,8 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
                            package_paths: Mapping[str, Path] | None = None,
                            max_bytes: int | None = None, top_file: str | None = None,
                            xacro_arguments: Mapping[str, str] | None = None,
-                           limits: PackageLimits | None = None) -> RobotModel:
+                           limits: PackageLimits | None = None,
+                           description_limits: DescriptionLimits | None = None) -> RobotModel:
     """Read a URDF, a xacro, a ZIP of description packages or an SRDL (RDF/XML or Turtle)
     into a validated robot model with its SRDL.
 
@@ -150,38 +152,53 @@ def read_robot_description(data: bytes, filename: str | None = None, *, base_iri
     top_file, xacro_arguments, limits:
         For a ZIP: the path of the top file inside it, the xacro ``name:=value``
         arguments, and the caps on the ZIP (:class:`~kb.robot.packages.PackageLimits`).
+    description_limits:
+        What the description may cost once read (:mod:`kb.robot.limits`: XML depth,
+        triples, links, joints, the chain; the settings' defaults if ``None``).
 
     Raises
     ------
     PayloadTooLarge
-        ``data`` is larger than ``max_bytes``, or a ZIP passes a cap (named).
+        ``data`` is larger than ``max_bytes``, a ZIP passes a cap, or the description
+        passes one of ``description_limits`` (each named).
     BadInput
         It cannot be read, declares unsafe XML entities, a xacro or ZIP is refused (the
         message names the include, the substitution or the cap), or it is not one valid robot.
     """
     data = checked_description(data, max_bytes)
+    bounds = description_limits or DescriptionLimits.from_settings()
     limit = len(data) if max_bytes is None else max_bytes
     if is_zip(data):
         with tempfile.TemporaryDirectory(prefix="roboearth-package-") as folder:
             tree = extract_package_zip(data, Path(folder), limits or PackageLimits())
             return read_description_tree(tree, top_file, xacro_arguments=xacro_arguments,
-                                         base_iri=base_iri, max_bytes=max(limit, 1 << 26))
+                                         base_iri=base_iri, max_bytes=max(limit, 1 << 26),
+                                         description_limits=bounds)
     if is_xacro(filename):
         data, meshes = _expanded_single_xacro(data, filename, source, package_paths, xacro_arguments,
                                               max(limit, 1 << 26))
         if description_format(data) == "urdf":
-            return read_urdf(data, base_iri=base_iri, meshes=meshes)
+            return _bounded(read_urdf(data, base_iri=base_iri, meshes=meshes, limits=bounds), bounds)
     kind = description_format(data)
     if kind == "urdf":
-        return read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri)
+        return _bounded(read_urdf(data, source=source, package_paths=package_paths, base_iri=base_iri,
+                                  limits=bounds), bounds)
     triples, warnings = parse_srdl(data, kind, base_iri=base_iri or document_base_iri(filename, "robot"),
-                                   max_bytes=len(data))
-    return model_from_srdl(triples, warnings=warnings)
+                                   max_bytes=len(data), limits=bounds)
+    return _bounded(model_from_srdl(triples, warnings=warnings, limits=bounds), bounds)
+
+
+def _bounded(model: RobotModel, bounds: DescriptionLimits) -> RobotModel:
+    # Before anything walks the chains (the kinematics, the reasoner): their cost grows
+    # with links x chain depth.
+    check_chain_cost(model.srdl, bounds)
+    return model
 
 
 def read_description_tree(tree: PackageTree, top_file: str | None, *,
                           xacro_arguments: Mapping[str, str] | None = None,
-                          base_iri: str | None = None, max_bytes: int = 1 << 26) -> RobotModel:
+                          base_iri: str | None = None, max_bytes: int = 1 << 26,
+                          description_limits: DescriptionLimits | None = None) -> RobotModel:
     """Read the description whose top file is ``top_file`` in a tree of packages (a folder on
     the command line, an extracted ZIP): xacro expanded with the tree's packages, meshes
     found in the tree.
@@ -193,7 +210,10 @@ def read_description_tree(tree: PackageTree, top_file: str | None, *,
     BadInput
         No such top file (the message lists the tree's description files), or what
         :func:`read_robot_description` refuses.
+    PayloadTooLarge
+        The description passes one of ``description_limits``.
     """
+    bounds = description_limits or DescriptionLimits.from_settings()
     if top_file is None:
         tops = sorted(p for p in tree.root.rglob("*") if p.is_file()
                       and p.name.lower().endswith((".urdf", ".urdf.xacro")))
@@ -211,9 +231,10 @@ def read_description_tree(tree: PackageTree, top_file: str | None, *,
     if description_format(data) != "urdf":
         triples, warnings = parse_srdl(data, description_format(data),
                                        base_iri=base_iri or document_base_iri(top.name, "robot"),
-                                       max_bytes=len(data))
-        return model_from_srdl(triples, warnings=warnings)
-    return read_urdf(data, base_iri=base_iri, meshes=lambda filename: tree.find_mesh(filename, top))
+                                       max_bytes=len(data), limits=bounds)
+        return _bounded(model_from_srdl(triples, warnings=warnings, limits=bounds), bounds)
+    return _bounded(read_urdf(data, base_iri=base_iri, meshes=lambda filename: tree.find_mesh(filename, top),
+                              limits=bounds), bounds)
 
 
 def enclosing_package(path: Path) -> dict[str, Path]:

@@ -27,12 +27,12 @@ from kb.errors import Conflict, NotFound
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
 from kb.literals import double, now_literal
-from kb.robot.description import LaserInfo, RobotInfo, read_robot_description, robot_info
+from kb.robot.description import LaserInfo, RobotInfo, robot_info
 from kb.robot.kinematics import LaserCandidate
 from kb.robot.model import RobotModel
-from kb.robot.packages import PackageLimits
 from kb.robot.reasoning import closure
 from kb.robot.srdl import model_from_srdl
+from kb.service.descriptions import description_limits, reason_robot
 from kb.vocab import RE
 
 __all__ = ["register_robot", "load_robot_model", "derive_robot_facts", "kinematic_chain",
@@ -64,7 +64,10 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     Raises
     ------
     PayloadTooLarge
-        The description exceeds the ``max_upload_bytes`` setting.
+        The description exceeds the ``max_upload_bytes`` setting or one of the
+        ``description_*`` limits (:mod:`kb.service.descriptions`).
+    ServiceBusy
+        Every process reading descriptions was busy for the whole time limit.
     BadInput
         Anything :func:`read_robot_description` or :func:`robot_info` refuses; nothing is stored.
     Conflict
@@ -72,16 +75,13 @@ def register_robot(knowledge_base: KnowledgeBase, uid: str, data: bytes, filenam
     """
     check_uid(uid)
     record = knowledge_base.iri("robots", uid)
-    model = read_robot_description(data, filename, max_bytes=knowledge_base.settings.max_upload_bytes,
-                                   top_file=top_file, xacro_arguments=xacro_arguments,
-                                   limits=PackageLimits.from_settings(knowledge_base.settings))
-    model.srdl, dropped = knowledge_base.without_claims_on_own_iris(model.srdl)
-    if dropped:
-        model.warnings.append(f"{dropped} triple(s) about the service's own IRIs "
-                              f"({knowledge_base.settings.base_iri}...) were left out of the description")
-    info = robot_info(model, laser=laser, same_layer=same_layer)
+    # Read (a package unpacked, a xacro expanded), checked against the limits and reasoned
+    # over in a bounded child process.
+    reasoned = reason_robot(knowledge_base, data, filename, laser=laser, top_file=top_file,
+                            xacro_arguments=xacro_arguments, same_layer=same_layer)
+    model, info = reasoned.model, reasoned.info
     description = model.srdl + _record_triples(record, uid, model)
-    inferred = closure(model.srdl) + _derived_triples(record, model, info)
+    inferred = reasoned.inferred + _derived_triples(record, model, info)
     with knowledge_base.writing:
         if not replace and robot_exists(knowledge_base, uid):
             raise Conflict(f"a robot is registered under {uid!r} already; choose another uid",
@@ -103,7 +103,8 @@ def load_robot_model(knowledge_base: KnowledgeBase, uid: str) -> RobotModel:
     triples = knowledge_base.run("graph", graph=record)
     if not triples:
         raise NotFound(f"no robot is registered under {uid!r}")
-    return model_from_srdl([triple for triple in triples if triple[0] != record])
+    return model_from_srdl([triple for triple in triples if triple[0] != record],
+                           limits=description_limits(knowledge_base))
 
 
 def stored_robot_info(knowledge_base: KnowledgeBase, uid: str) -> RobotInfo:
@@ -148,7 +149,8 @@ def derive_robot_facts(knowledge_base: KnowledgeBase, uid: str, *, laser: str | 
     model = load_robot_model(knowledge_base, uid)
     info = robot_info(model, laser=laser)
     knowledge_base.store.replace_graph(inferred_graph(record),
-                                       closure(model.srdl) + _derived_triples(record, model, info))
+                                       closure(model.srdl, limits=description_limits(knowledge_base))
+                                       + _derived_triples(record, model, info))
     return info
 
 
