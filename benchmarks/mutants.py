@@ -143,7 +143,7 @@ MUTANTS: tuple[Mutant, ...] = (
              "if False:\n            raise Conflict(f\"environment {environment!r} has no OctoMap to make maps from"),),
            ("tests/test_service.py", "tests/test_error_paths.py")),
     Mutant("uploads may speak for the service's own IRIs", "kb/knowledge.py",
-           (("kept = [triple for triple in triples if not str(triple[0]).startswith(ours)]", "kept = list(triples)"),),
+           (("kept = [triple for triple in triples if not str(triple[0]).startswith(base_iri)]", "kept = list(triples)"),),
            ("tests/test_api.py",)),
     Mutant("the public query check skipped", "kb/sparql/checks.py",
            (("    if isinstance(verdict, BadInput):\n        raise BadInput(verdict.message, code=verdict.code)",

@@ -92,7 +92,7 @@ def test_an_uploaded_environment_is_listed_with_its_octomap(stocked):
     (lambda data: data[: len(data) // 2], "truncated"),
     (lambda data: data + b"\x00trailing", "9 bytes after its last node"),
     (lambda data: b"# Octomap OcTree binary file\nid OcTree\nsize 10\nres -1\ndata\n" + data[200:],
-     "resolution must be a finite number > 0 metres, got -1.0"),
+     "resolution must be from 0.001 to 100 metres, got -1.0"),
     (lambda data: b"not an octomap at all", "not an OctoMap file"),
 ])
 def test_a_corrupted_octomap_upload_is_refused_and_nothing_is_stored(client, auth, room_bt, knowledge_base,
