@@ -3,7 +3,8 @@
 ``POST /api/environments/{uid}/scans`` with synthetic demo-room scans (PLY, poses as a
 JSON field) and with ``spherical_scan.graph``; the revision downloaded as ``.ot`` has
 pyoctomap's leaves, the same scans sent again saturate as octomap's do, and the 2D maps
-follow the new revision.
+follow the new revision: a revision of the one before, its maps remade in the background
+and superseding the old ones, subscribers told on the event stream.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from kb.mapping.octomap import read_octomap
 from kb.mapping.scan_files import read_scan_file
 from kb.service.demo import DEMO_URDF
 from tests.conftest import shared_file
-from tests.octomap_reference import inserted_by_octomap, tree_leaves
+from tests.octomap_reference import assert_same_leaves, inserted_by_octomap, tree_leaves
 from tests.service_client import ServiceServer, cli
-from tests.test_scans import assert_same_leaves, ply_binary, room_scans
+from tests.test_changing_world_e2e import EventClient, wait_for
+from tests.test_scans import ply_binary, room_scans
 
 
 @pytest.fixture
@@ -71,13 +73,34 @@ def test_scans_over_http_make_octomaps_tree_and_the_maps_follow(data, token):
         status, answer = server.json("POST", "/api/map-requests", {"environment": "room", "robot": "rover"})
         assert status == 200, answer
         assert {m["kind"] for m in answer["maps"] if m["generated"]} == {"localization", "navigation"}
+        old = {m["kind"]: m["id"] for m in answer["maps"]}
 
         # The same scans again, into the stored revision: octomap inserting them twice.
-        status, body = send_scans(server, "room", files, {"poses": poses}, token)
-        assert status == 201, body
-        second, record = current_octomap(server, "room")
-        assert_same_leaves(second, tree_leaves(inserted_by_octomap(scans, 0.05, tree=reference)))
-        assert sum(m["kind"] == "octomap" for m in record["maps"]) == 2
+        stream = EventClient(server.port, "/api/events?environment=room")
+        try:
+            status, body = send_scans(server, "room", files, {"poses": poses}, token)
+            assert status == 201, body
+            second, record = current_octomap(server, "room")
+            assert_same_leaves(second, tree_leaves(inserted_by_octomap(scans, 0.05, tree=reference)))
+            assert sum(m["kind"] == "octomap" for m in record["maps"]) == 2
+
+            # A revision like any other: of the one before, by the token's name, with the
+            # voxels changed; the served robot's maps are remade and the old ones superseded.
+            revisions = json.loads(server.get("/api/environments/room/revisions"))
+            assert [r["change"] for r in revisions] == ["scans", "scans"]
+            assert revisions[0]["id"] == body["revision_id"] and revisions[0]["revision_of"] == revisions[1]["id"]
+            assert revisions[0]["author"] == "scanner" and revisions[0]["changed_voxels"] > 0
+            wait_for(lambda: json.loads(server.get("/api/environments/room/remaking"))["counts"]["done"] == 2,
+                     what="both maps remade")
+            for kind in ("localization", "navigation"):
+                superseded = json.loads(server.get(f"/api/maps/{old[kind]}"))
+                assert superseded["current"] is False and superseded["superseded_by"]
+            wait_for(lambda: len(stream.events) == 5, what="five events on the stream")
+            revised = [data for _, kind, data in stream.events if kind == "octomap.revised"]
+            assert [e["revision"] for e in revised] == [body["revision_id"]]
+            assert revised[0]["change"] == "scans" and revised[0]["remaking"] == 2
+        finally:
+            stream.close()
 
         # octomap's own ScanGraph, with a sensor model and a max range, into a new environment.
         status, body = server.upload("/api/environments", {"uid": "sphere"}, {}, token)

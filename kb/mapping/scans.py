@@ -16,9 +16,11 @@ the second one:
    batch after batch, as ``updateNode(key, log_odds, lazy_eval=false)`` does: a voxel
    already at the clamping bound the change pushes towards is left alone, otherwise the
    change is added in float32 and the result clamped to ``[clamp_min, clamp_max]``; a
-   voxel not in the tree starts at 0. The tree is then pruned as octomap prunes while
-   it updates: a node on the path to a changed voxel becomes one leaf when its eight
-   children are leaves of one value; nodes off those paths keep their shape.
+   voxel not in the tree starts at 0. The voxels' outcomes then go into the tree
+   through :func:`kb.mapping.fusion.set_voxels` (the core OctoMap updates share), pruned
+   as octomap prunes while it updates: a node on the path to an updated voxel becomes
+   one leaf when its eight children are leaves of one value; nodes off those paths keep
+   their shape.
 
 Keys are octomap's: ``floor(coordinate / resolution) + 32768`` per axis, packed into an
 int64 *Morton code* (bit ``3 i + axis`` is bit ``i`` of that axis's key, x lowest, so a
@@ -41,7 +43,8 @@ import numpy as np
 
 from kb.compiled import inline, kernel
 from kb.errors import BadInput, PayloadTooLarge
-from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH, OctoMap, _logodds
+from kb.mapping.fusion import Fused, prune_tree, set_voxels
+from kb.mapping.octomap import KEY_OFFSET, TREE_DEPTH, OctoMap, _logodds, max_likelihood, write_bt, write_ot
 
 #: Key space of one axis (octomap's ``2 * tree_max_val``).
 KEY_RANGE = 2 * KEY_OFFSET
@@ -577,7 +580,7 @@ def _check_resolution(resolution: object) -> float:
 
 def insert_scans(scans: Iterable[Scan], resolution: float, *, octomap: OctoMap | None = None,
                  max_range: float = -1.0, sensor_model: SensorModel = SensorModel(),
-                 max_voxels: int | None = None) -> OctoMap:
+                 max_voxels: int | None = None) -> Fused:
     """Insert ``scans``, one after the other, as octomap's ``insertPointCloud`` does.
 
     Parameters
@@ -595,8 +598,9 @@ def insert_scans(scans: Iterable[Scan], resolution: float, *, octomap: OctoMap |
 
     Returns
     -------
-    OctoMap
-        An ``OcTree`` with the full log-odds, pruned as octomap leaves it.
+    Fused
+        An ``OcTree`` with the full log-odds, pruned as octomap leaves it, and how many
+        voxels changed value.
 
     Raises
     ------
@@ -647,7 +651,7 @@ def leaf_codes(octomap: OctoMap) -> tuple[np.ndarray, np.ndarray]:
 def apply_log_odds_updates(octomap: OctoMap,
                            batches: Iterable[tuple[np.ndarray, np.ndarray]],
                            clamp_min: float, clamp_max: float, *,
-                           max_voxels: int | None = None) -> OctoMap:
+                           max_voxels: int | None = None) -> Fused:
     """Add log-odds changes to voxels of a tree, batch after batch; clamp; prune.
 
     Each batch is ``(codes, delta)``: int64 Morton codes of distinct voxels and the
@@ -669,8 +673,9 @@ def apply_log_odds_updates(octomap: OctoMap,
 
     Returns
     -------
-    OctoMap
-        The tree after, an ``OcTree`` (colours and stamps of the tree before are dropped).
+    Fused
+        The tree after, an ``OcTree`` (colours and stamps of the tree before are dropped),
+        and how many voxels changed value.
 
     Raises
     ------
@@ -702,136 +707,8 @@ def apply_log_odds_updates(octomap: OctoMap,
             raise PayloadTooLarge(f"the scans change more than {max_voxels} voxels "
                                   "(setting ROBOEARTH_SCAN_MAX_VOXELS)", code="too_many_voxels")
     used = keys != _EMPTY
-    changed, changed_value = keys[used], values[used]
-    order = np.argsort(changed)
-    return _rebuild(octomap.resolution, start, depth, leaf_value, changed[order],
-                    changed_value[order])
-
-
-def _rebuild(resolution: float, start: np.ndarray, depth: np.ndarray, value: np.ndarray,
-             changed: np.ndarray, changed_value: np.ndarray) -> OctoMap:
-    """The leaves after voxels ``changed`` (sorted codes) took ``changed_value``.
-
-    ``start``/``depth``/``value``: the leaves before, sorted by code. A leaf before
-    that holds changed voxels is expanded as octomap's ``expandNode`` does (its
-    children off the paths to them keep its value); then nodes on those paths collapse
-    bottom-up where their eight children are leaves of one value (``pruneNode``).
-    """
-    # Nodes on the paths to changed voxels, per depth (prefix codes, sorted, distinct).
-    path = [_distinct(changed >> (3 * (TREE_DEPTH - d))) for d in range(TREE_DEPTH)]
-    split = np.zeros(start.shape[0], bool)
-    if changed.size and start.size:
-        first = np.searchsorted(changed, start, side="left")
-        last = np.searchsorted(changed, start + (np.int64(1) << (3 * (TREE_DEPTH - depth))),
-                               side="left")
-        split = last > first
-    kept = ~split
-    # Leaves per depth: (prefix code, value), before collapsing.
-    level_codes = [[] for _ in range(TREE_DEPTH + 1)]
-    level_values = [[] for _ in range(TREE_DEPTH + 1)]
-    for d in range(TREE_DEPTH + 1):
-        here = kept & (depth == d)
-        level_codes[d].append(start[here] >> (3 * (TREE_DEPTH - d)))
-        level_values[d].append(value[here])
-    level_codes[TREE_DEPTH].append(changed)
-    level_values[TREE_DEPTH].append(changed_value)
-    # Children of path nodes inside an expanded leaf, off the path: that leaf's value.
-    split_start, split_depth, split_value = start[split], depth[split], value[split]
-    split_end = split_start + (np.int64(1) << (3 * (TREE_DEPTH - split_depth)))
-    for d in range(TREE_DEPTH):
-        nodes = path[d]
-        if not nodes.size or not split_start.size:
-            continue
-        node_start = nodes << (3 * (TREE_DEPTH - d))
-        j = np.searchsorted(split_start, node_start, side="right") - 1
-        inside = j >= 0
-        j = np.maximum(j, 0)
-        inside &= (node_start < split_end[j]) & (split_depth[j] <= d)
-        if not inside.any():
-            continue
-        children = (nodes[inside][:, None] * 8 + np.arange(8)).reshape(-1)
-        child_value = np.repeat(split_value[j[inside]], 8)
-        on_path = path[d + 1] if d + 1 < TREE_DEPTH else changed
-        off = ~_member(children, on_path)
-        level_codes[d + 1].append(children[off])
-        level_values[d + 1].append(child_value[off])
-    return _collapse(resolution, level_codes, level_values,
-                     lambda d, parents: _member(parents, path[d]))
-
-
-def prune(octomap: OctoMap) -> OctoMap:
-    """octomap's ``prune()``: below the root, bottom-up, every node whose eight children
-    are leaves of one log-odds becomes one leaf (whose value it takes)."""
-    start, depth = leaf_codes(octomap)
-    level_codes = [[start[depth == d] >> (3 * (TREE_DEPTH - d))] for d in range(TREE_DEPTH + 1)]
-    level_values = [[octomap.log_odds[depth == d]] for d in range(TREE_DEPTH + 1)]
-    return _collapse(octomap.resolution, level_codes, level_values,
-                     lambda d, parents: np.full(parents.shape[0], d > 0))
-
-
-def _collapse(resolution: float, level_codes: list[list[np.ndarray]],
-              level_values: list[list[np.ndarray]], allowed) -> OctoMap:
-    """Collapse leaves bottom-up, as ``pruneNode``: at each depth, a parent that
-    ``allowed(parent depth, parent codes)`` admits and whose eight children are all
-    leaves of one value becomes a leaf of that value (child 0's, as octomap copies it).
-
-    ``level_codes[d]``/``level_values[d]``: arrays of the leaves at depth ``d`` (prefix
-    codes ``morton >> 3 * (16 - d)``) and their log-odds.
-    """
-    out_codes, out_depth, out_values = [], [], []
-    carry_codes = np.zeros(0, np.int64)
-    carry_values = np.zeros(0, np.float32)
-    for d in range(TREE_DEPTH, 0, -1):
-        codes = np.concatenate(level_codes[d] + [carry_codes])
-        vals = np.concatenate(level_values[d] + [carry_values]).astype(np.float32)
-        order = np.argsort(codes, kind="stable")
-        codes, vals = codes[order], vals[order]
-        parent = codes >> 3
-        collapse = np.zeros(codes.shape[0], bool)
-        carry_codes = np.zeros(0, np.int64)
-        carry_values = np.zeros(0, np.float32)
-        if codes.size:
-            group = np.concatenate([[0], np.flatnonzero(np.diff(parent)) + 1])
-            sizes = np.diff(np.concatenate([group, [codes.size]]))
-            low = np.minimum.reduceat(vals, group)
-            high = np.maximum.reduceat(vals, group)
-            full = (sizes == 8) & (low == high) & allowed(d - 1, parent[group])
-            if full.any():
-                collapse = np.repeat(full, sizes)
-                carry_codes = parent[group][full]
-                carry_values = vals[group][full]
-        out_codes.append(codes[~collapse] << (3 * (TREE_DEPTH - d)))
-        out_depth.append(np.full(int((~collapse).sum()), d, np.int64))
-        out_values.append(vals[~collapse])
-    root_codes = np.concatenate(level_codes[0] + [carry_codes])
-    out_codes.append(root_codes)
-    out_depth.append(np.zeros(root_codes.shape[0], np.int64))
-    out_values.append(np.concatenate(level_values[0] + [carry_values]).astype(np.float32))
-    codes = np.concatenate(out_codes)
-    depth = np.concatenate(out_depth)
-    order = np.argsort(codes, kind="stable")
-    codes, depth = codes[order], depth[order]
-    origin = morton_keys(codes).astype(np.int64) - KEY_OFFSET
-    return OctoMap(resolution, "OcTree", origin, np.int64(1) << (TREE_DEPTH - depth),
-                   np.concatenate(out_values)[order])
-
-
-def _distinct(sorted_codes: np.ndarray) -> np.ndarray:
-    if sorted_codes.size == 0:
-        return sorted_codes
-    keep = np.empty(sorted_codes.shape[0], bool)
-    keep[0] = True
-    np.not_equal(sorted_codes[1:], sorted_codes[:-1], out=keep[1:])
-    return sorted_codes[keep]
-
-
-def _member(values: np.ndarray, sorted_set: np.ndarray) -> np.ndarray:
-    """Which of ``values`` are in ``sorted_set`` (sorted, distinct)."""
-    if sorted_set.size == 0:
-        return np.zeros(values.shape[0], bool)
-    at = np.searchsorted(sorted_set, values)
-    at[at == sorted_set.size] = 0
-    return sorted_set[at] == values
+    order = np.argsort(keys[used])
+    return set_voxels(octomap, keys[used][order], values[used][order])
 
 
 def encode_octomap(octomap: OctoMap, file_format: str,
@@ -845,11 +722,9 @@ def encode_octomap(octomap: OctoMap, file_format: str,
     BadInput
         ``file_format`` is neither ``"ot"`` nor ``"bt"``.
     """
-    from kb.mapping.octomap import max_likelihood, write_bt, write_ot
-
     if file_format == "ot":
         return write_ot(octomap)
     if file_format == "bt":
-        return write_bt(prune(max_likelihood(octomap, *sensor_model.clamp_log_odds)))
+        return write_bt(prune_tree(max_likelihood(octomap, *sensor_model.clamp_log_odds)))
     raise BadInput(f"an OctoMap is written as 'bt' or 'ot', not {file_format!r}",
                    code="bad_format")
