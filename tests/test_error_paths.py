@@ -465,3 +465,36 @@ def test_bounded_work_that_fails_or_finds_no_free_child_is_named():
     assert busy._slots.acquire()  # the one child slot taken, as a running job takes it
     code, message = _code_of(lambda: busy.run(int, "1"))
     assert code == "busy" and "busy with the test work" in message
+
+
+# -- revisions, fusion, events, webhooks (issue 13) ------------------------------------
+
+def test_a_subscription_to_an_unknown_event_is_bad_events(knowledge_base):
+    from kb.service.webhooks import create_subscription
+
+    code, message = _code_of(lambda: create_subscription(
+        knowledge_base, {"url": "https://8.8.8.8/", "events": ["map.deleted"]}, "me"))
+    assert code == "bad_events" and "non-empty list of" in message
+
+
+def test_an_event_id_the_server_never_sent_is_bad_event_id(client):
+    refused(client.get("/api/events", headers={"Last-Event-ID": "not-an-id"}), 400, "bad_event_id", "Last-Event-ID")
+
+
+def test_overlapping_cubes_in_an_update_are_overlapping_leaves():
+    from kb.mapping.fusion import fuse_log_odds
+
+    solid = np.ones((2, 2, 2), bool)
+    tree = octomap_from_voxels(solid, ~solid, 0.1, (0, 0, 0))
+    origin = np.array([[0, 0, 0], [0, 0, 0]], np.int64)
+    code, message = _code_of(lambda: fuse_log_odds(tree, origin, np.array([2, 1]), np.array([0.4, 0.4], np.float32)))
+    assert code == "overlapping_leaves" and "overlap" in message
+
+
+def test_a_revision_that_keeps_losing_the_race_is_busy_environment(stocked, knowledge_base, monkeypatch):
+    import kb.service.environments as environments
+
+    monkeypatch.setattr(environments, "_commit_revision", lambda *args, **kwargs: None)  # another always won
+    code, message = _code_of(lambda: environments.merge_into_current(
+        knowledge_base, "room", lambda tree: (tree, 0), "update.ot", author=None, change="test"))
+    assert code == "busy_environment" and "send it again" in message
