@@ -6,7 +6,8 @@ import threading
 
 import pytest
 
-from rdflib import URIRef
+from rdflib import Literal, URIRef
+from rdflib.namespace import RDFS
 
 from kb.errors import BadInput, Conflict, NotFound
 from kb.knowledge import KnowledgeBase
@@ -385,3 +386,28 @@ def test_a_restart_with_another_threshold_makes_maps_of_its_own_and_keeps_the_ea
         assert_same_map(stored_map(low, after["id"]), reference_map(leaves, 5, 5, threshold=0.1))
     finally:
         default.close()
+
+
+GRAPH = "http://example.org/graphs/one"
+THING = URIRef("http://example.org/thing")
+
+
+@pytest.mark.parametrize("write", [
+    lambda store: store.add_to_graph(GRAPH, [(THING, RDFS.label, Literal("added"))]),
+    lambda store: store.replace_graph(GRAPH, [(THING, RDFS.label, Literal("replaced"))]),
+    lambda store: store.replace_graphs({GRAPH: [(THING, RDFS.label, Literal("one"))], GRAPH + "2": []}),
+    lambda store: store.drop_graph(GRAPH),
+    lambda store: store.update(f"INSERT DATA {{ GRAPH <{GRAPH}> {{ <{THING}> <{RDFS.label}> 'updated' }} }}"),
+], ids=["add_to_graph", "replace_graph", "replace_graphs", "drop_graph", "update"])
+def test_every_kind_of_write_moves_the_generation_kept_answers_key_on(write):
+    from kb.store import OxigraphStore
+
+    store = OxigraphStore()
+    store.replace_graph(GRAPH, [(THING, RDFS.label, Literal("old"))])
+    before = store.generation
+    write(store)
+    assert store.generation > before
+    failing = store.generation
+    with pytest.raises(RuntimeError):  # a write that fails may still have begun: caches must not trust it
+        store.update(f"DROP GRAPH <{GRAPH}absent>")
+    assert store.generation > failing

@@ -181,21 +181,3 @@ def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_node
     store.replace_graphs({G: [], G + "2": [(S, RDFS.label, Literal("new"))]})
     assert store.graph_names() == [G + "2"]
 
-
-@pytest.mark.parametrize("write", [
-    lambda store: store.add_to_graph(G, [(S, RDFS.label, Literal("added"))]),
-    lambda store: store.replace_graph(G, [(S, RDFS.label, Literal("replaced"))]),
-    lambda store: store.replace_graphs({G: [(S, RDFS.label, Literal("one"))], G + "2": []}),
-    lambda store: store.drop_graph(G),
-    lambda store: store.update(f"INSERT DATA {{ GRAPH <{G}> {{ <{S}> <{RDFS.label}> 'updated' }} }}"),
-], ids=["add_to_graph", "replace_graph", "replace_graphs", "drop_graph", "update"])
-def test_every_kind_of_write_moves_the_generation_kept_answers_key_on(write):
-    store = OxigraphStore()
-    store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
-    before = store.generation
-    write(store)
-    assert store.generation > before
-    failing = store.generation
-    with pytest.raises(RuntimeError):  # a write that fails may still have begun: caches must not trust it
-        store.update(f"DROP GRAPH <{G}absent>")
-    assert store.generation > failing
