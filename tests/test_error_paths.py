@@ -491,10 +491,15 @@ def test_overlapping_cubes_in_an_update_are_overlapping_leaves():
     assert code == "overlapping_leaves" and "overlap" in message
 
 
+def _unchanged(tree):
+    """A fusion that changes nothing (module level: it runs in a bounded child, so it pickles)."""
+    return tree, 0
+
+
 def test_a_revision_that_keeps_losing_the_race_is_busy_environment(stocked, knowledge_base, monkeypatch):
     import kb.service.environments as environments
 
     monkeypatch.setattr(environments, "_commit_revision", lambda *args, **kwargs: None)  # another always won
     code, message = _code_of(lambda: environments.merge_into_current(
-        knowledge_base, "room", lambda tree: (tree, 0), "update.ot", author=None, change="test"))
+        knowledge_base, "room", _unchanged, "update.ot", author=None, change="test"))
     assert code == "busy_environment" and "send it again" in message
