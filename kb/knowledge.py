@@ -17,6 +17,7 @@ from kb.sparql.results import Answer, negotiate
 from kb.settings import Settings
 from kb.sparql.checks import looks_like_update
 from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer
+from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
@@ -51,6 +52,8 @@ class KnowledgeBase:
             self.store = store
         elif in_memory:
             self.store = OxigraphStore(None)
+        elif self.settings.store != "embedded":
+            self.store = SparqlHttpStore(self.settings.store, self.settings.store_update or None)
         else:
             self.store = OxigraphStore(data / "store")
         self.blobs = BlobStore(data / "blobs")

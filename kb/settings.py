@@ -71,9 +71,28 @@ def _base_iri(text: str) -> str:
     return text
 
 
+def _store(text: str) -> str:
+    if text != "embedded" and not text.startswith(("http://", "https://")):
+        raise ValueError(f"expected 'embedded' or an http(s) URL of a SPARQL endpoint, got {text!r}")
+    return text
+
+
+def _optional_url(text: str) -> str:
+    if text and not text.startswith(("http://", "https://")):
+        raise ValueError(f"expected an http(s) URL, got {text!r}")
+    return text
+
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("data", "./roboearth-data",
             "Directory of the on-disk store and its blobs.", str),
+    Setting("store", "embedded",
+            "Where the RDF lives: 'embedded' (the on-disk Oxigraph store under the data "
+            "directory) or the URL of a SPARQL 1.1 query endpoint (Oxigraph server, Virtuoso).",
+            _store),
+    Setting("store_update", "",
+            "URL of the SPARQL 1.1 update endpoint of a remote store (default: the query URL).",
+            _optional_url),
     Setting("base_iri", "http://localhost:5000/kb/",
             "Base under which environment, robot and map IRIs are minted; ends in '/'.", _base_iri),
     Setting("query_time_limit", 10.0,

@@ -53,3 +53,62 @@ def app(knowledge_base):
 @pytest.fixture
 def client(app):
     return app.test_client()
+
+
+# -- the stores behind the contract and end-to-end tests ----------------------------------
+
+STORE_KINDS = ("embedded", "oxigraph-server", "virtuoso")
+
+
+@pytest.fixture(scope="session")
+def engine_servers(tmp_path_factory):
+    """The SPARQL servers, each started on first use and stopped at the end of the session."""
+    from contextlib import ExitStack
+
+    from tests import engines
+
+    started: dict = {}
+    with ExitStack() as stack:
+        def get(name: str):
+            if name not in started:
+                reason = engines.missing(name)
+                if reason is not None:
+                    if engines.required():
+                        pytest.fail(reason + " (required under ROBOEARTH_REQUIRE_SHARED=1 / CI)")
+                    pytest.skip(reason)
+                folder = tmp_path_factory.mktemp(name)
+                start = engines.oxigraph_server if name == "oxigraph-server" else engines.virtuoso
+                started[name] = stack.enter_context(start(folder))
+            return started[name]
+        yield get
+
+
+@pytest.fixture(params=STORE_KINDS)
+def store_kind(request) -> str:
+    return request.param
+
+
+@pytest.fixture
+def graph_store(store_kind, engine_servers, tmp_path):
+    """A new, empty GraphStore of each kind: embedded on disk, or a cleared server."""
+    from kb.store import OxigraphStore
+    from kb.store.sparql_http import SparqlHttpStore
+    from tests import engines
+
+    if store_kind == "embedded":
+        store = OxigraphStore(tmp_path / "store")
+    else:
+        engine = engine_servers(store_kind)
+        store = SparqlHttpStore(engine.query_url, engine.update_url)
+        engines.clear(store)
+    yield store
+    store.close()
+
+
+def store_settings(store_kind: str, engine_servers, data: Path, **overrides) -> Settings:
+    """Settings of a knowledge base in ``data`` whose store is of ``store_kind``."""
+    values = {"data": str(data), **overrides}
+    if store_kind != "embedded":
+        engine = engine_servers(store_kind)
+        values.update(store=engine.query_url, store_update=engine.update_url)
+    return Settings.load(values, environ={})

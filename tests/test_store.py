@@ -11,6 +11,8 @@ from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
 from kb.sparql.checks import looks_like_update
 from kb.store import OxigraphStore, Rows
+from tests import engines
+from tests.conftest import store_settings
 
 G = "http://example.org/graphs/one"
 S = URIRef("http://example.org/thing")
@@ -31,15 +33,15 @@ def test_on_disk_store_keeps_its_graphs_when_reopened(tmp_path):
     reopened.close()
 
 
-def test_replace_graph_swaps_the_whole_graph():
-    store = OxigraphStore()
+def test_replace_graph_swaps_the_whole_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old")), (S, RDFS.comment, Literal("old too"))])
     store.replace_graph(G, [(S, RDFS.label, Literal("new"))])
     assert labels(store) == ["new"]
 
 
-def test_failure_while_replacing_keeps_the_old_graph():
-    store = OxigraphStore()
+def test_failure_while_replacing_keeps_the_old_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
 
     def triples_that_fail_half_way():
@@ -51,8 +53,8 @@ def test_failure_while_replacing_keeps_the_old_graph():
     assert labels(store) == ["old"]
 
 
-def test_a_failing_update_changes_nothing():
-    store = OxigraphStore()
+def test_a_failing_update_changes_nothing(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
     with pytest.raises(Exception):
         # The second operation fails (no such graph), so the first must not stick.
@@ -60,8 +62,8 @@ def test_a_failing_update_changes_nothing():
     assert labels(store) == ["old"]
 
 
-def test_terms_round_trip_through_the_store():
-    store = OxigraphStore()
+def test_terms_round_trip_through_the_store(graph_store):
+    store = graph_store
     triples = [
         (S, RDFS.label, Literal("Küche", lang="de")),
         (S, URIRef("http://example.org/height"), Literal("0.303", datatype=XSD.double)),
@@ -77,8 +79,8 @@ def test_terms_round_trip_through_the_store():
     assert isinstance(objects["http://example.org/part"], BNode)
 
 
-def test_drop_graph_removes_only_that_graph():
-    store = OxigraphStore()
+def test_drop_graph_removes_only_that_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
     store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
     store.drop_graph(G)
@@ -90,8 +92,8 @@ HOSTILE = 'x" } ; DROP ALL ; #'
 
 
 @pytest.mark.parametrize("value", [Literal(HOSTILE), HOSTILE])
-def test_a_bound_literal_stays_an_inert_literal(value):
-    store = OxigraphStore()
+def test_a_bound_literal_stays_an_inert_literal(graph_store, value):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("safe"))])
     rows = store.query("SELECT ?s ?label WHERE { GRAPH ?g { ?s ?p ?label } }", {"label": value})
     assert len(rows) == 0
@@ -102,18 +104,22 @@ def test_a_bound_literal_stays_an_inert_literal(value):
     assert labels(store) == sorted(["safe", HOSTILE])
 
 
-def test_a_hostile_iri_is_refused_not_pasted():
-    store = OxigraphStore()
+def test_a_hostile_iri_is_refused_not_pasted(graph_store):
+    store = graph_store
     with pytest.raises(BadInput) as caught:
         store.query("SELECT * WHERE { ?s ?p ?o }", {"s": URIRef("http://x/> } ; DROP ALL ; #")})
     assert caught.value.code == "bad_iri"
 
 
-@pytest.fixture(params=["in memory", "on disk"])
-def public(request, tmp_path):
-    """A knowledge base whose public queries run in-thread (in memory) or in workers (on disk)."""
-    settings = Settings.load({"data": str(tmp_path / "data"), "query_row_limit": 20}, environ={})
+@pytest.fixture(params=["in memory", "on disk", "oxigraph-server", "virtuoso"])
+def public(request, tmp_path, engine_servers):
+    """A knowledge base whose public queries run in-thread (in memory), in workers (on
+    disk) or on a SPARQL server."""
+    kind = "embedded" if request.param in ("in memory", "on disk") else request.param
+    settings = store_settings(kind, engine_servers, tmp_path / "data", query_row_limit=20)
     knowledge_base = KnowledgeBase(settings, in_memory=request.param == "in memory")
+    if kind != "embedded":
+        engines.clear(knowledge_base.store)
     yield knowledge_base
     knowledge_base.close()
 
@@ -147,21 +153,22 @@ def test_an_update_hidden_from_the_keyword_check_still_cannot_write(public):
 def test_the_read_only_entry_point_enforces_the_row_limit(public):
     public.store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
                                    for i in range(20)])
-    rows = public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
+    # rdfs:label only: a server's union default graph also holds the shared generation.
+    rows = public.public_query(f"SELECT ?s WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert isinstance(rows, Rows) and len(rows) == 20
     public.store.add_to_graph(G, [(S, RDFS.label, Literal("one too many"))])
     with pytest.raises(BadInput) as caught:
-        public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
+        public.public_query(f"SELECT ?s WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert caught.value.code == "too_many_rows"
 
 
 def test_the_default_graph_is_the_union_of_all_graphs(public):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
     public.store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
-    rows = public.public_query("SELECT ?o WHERE { ?s ?p ?o }")
+    rows = public.public_query(f"SELECT ?o WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert sorted(str(row["o"]) for row in rows) == ["a", "b"]
     assert public.public_query("ASK { ?s ?p 'a' }") is True
-    triples = public.public_query("CONSTRUCT WHERE { ?s ?p ?o }")
+    triples = public.public_query(f"CONSTRUCT WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert sorted(str(o) for _, _, o in triples) == ["a", "b"]
 
 
@@ -172,8 +179,11 @@ def test_a_syntax_error_names_the_problem(public):
     assert "error" in caught.value.message.lower()
 
 
-def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_nodes():
-    store = OxigraphStore()
+def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_nodes(graph_store, store_kind):
+    store = graph_store
+    if store_kind == "virtuoso":
+        pytest.xfail("Virtuoso: a blank node shared by two graphs of one write becomes two "
+                     "(kb/store/sparql_http.py's table)")
     shared = BNode("box")
     store.replace_graphs({G: [(S, RDFS.seeAlso, shared)], G + "2": [(shared, RDFS.label, Literal("box"))]})
     rows = store.query("SELECT ?label WHERE { GRAPH ?a { ?s ?p ?box } GRAPH ?b { ?box ?q ?label } }")

@@ -129,8 +129,7 @@ class OxigraphStore:
         drops, blocks = [], []
         for graph, triples in graphs.items():
             target = _named_node(graph)
-            data = ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
-                                format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
+            data = ntriples_text(triples)
             drops.append(f"DROP SILENT GRAPH {target} ;\n")
             blocks.append(f"GRAPH {target} {{\n{data}}}\n")
         if drops:
@@ -214,23 +213,13 @@ class OxigraphStore:
         name = formats.get(kind)
         if name is None:
             raise not_acceptable_for(kind)
-        media_type = BY_NAME[name].media_type
         try:
             if isinstance(result, ox.QueryBoolean):
-                return Answer(result.serialize(format=_RESULTS_FORMATS[name]), media_type)
+                return convert_answer(None, kind, name, boolean=bool(result))
             # The first TSV line is the header; N-Triples has none.
             lines = _LineLimitedBuffer(row_limit + (kind == SOLUTIONS), deadline)
-            if kind == SOLUTIONS:
-                result.serialize(output=lines, format=ox.QueryResultsFormat.TSV)
-                body = lines.getvalue()
-                if name != "tsv":
-                    body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
-                        format=_RESULTS_FORMATS[name])
-            else:
-                result.serialize(output=lines, format=ox.RdfFormat.N_TRIPLES)
-                body = lines.getvalue()
-                if name != "ntriples":
-                    body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
+            result.serialize(output=lines, format=ox.QueryResultsFormat.TSV if kind == SOLUTIONS
+                             else ox.RdfFormat.N_TRIPLES)
         except _TooManyLines:
             raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
                            code="too_many_rows") from None
@@ -238,7 +227,7 @@ class OxigraphStore:
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
         except (OSError, ValueError) as error:
             raise BadInput(f"the query failed: {error}", code="query_failed") from None
-        return Answer(body or b"", media_type)
+        return convert_answer(lines.getvalue(), kind, name)
 
     def graph_names(self) -> list[str]:
         return [node.value for node in self._store.named_graphs() if isinstance(node, ox.NamedNode)]
@@ -267,6 +256,58 @@ class OxigraphStore:
             raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
 
 
+def convert_answer(body: bytes | None, kind: str, name: str, *, boolean: bool | None = None) -> Answer:
+    """An answer in the format ``name`` from SPARQL TSV (solutions) or N-Triples (a graph),
+    the lossless line formats answers are counted in, or from an ASK's ``boolean``.
+
+    Raises
+    ------
+    BadInput
+        The text does not parse (``query_failed``).
+    """
+    media_type = BY_NAME[name].media_type
+    try:
+        if boolean is not None:
+            # pyoxigraph makes booleans only as answers: ask an empty store.
+            answered = _EMPTY.query("ASK {}" if boolean else "ASK { FILTER(false) }")
+            return Answer(answered.serialize(format=_RESULTS_FORMATS[name]), media_type)
+        if kind == SOLUTIONS:
+            if name != "tsv":
+                body = ox.parse_query_results(body, ox.QueryResultsFormat.TSV).serialize(
+                    format=_RESULTS_FORMATS[name])
+        elif name != "ntriples":
+            body = ox.serialize(ox.parse(body, ox.RdfFormat.N_TRIPLES), format=_RDF_FORMATS[name])
+    except (OSError, ValueError) as error:
+        raise BadInput(f"the query failed: {error}", code="query_failed") from None
+    return Answer(body or b"", media_type)
+
+
+def check_is_one_query(text: str, base_iri: str | None = None) -> None:
+    """Parse ``text`` as one SPARQL query (pyoxigraph evaluates lazily: nothing runs).
+
+    Raises
+    ------
+    BadInput
+        ``text`` is not a query (``sparql_syntax``, with the parser's message).
+    """
+    try:
+        _EMPTY.query(text, base_iri=base_iri)
+    except SyntaxError as error:
+        raise BadInput(f"SPARQL syntax error: {error}", code="sparql_syntax") from None
+
+
+def binding_text(value: Binding) -> str:
+    """A term or plain value as SPARQL / N-Triples text (escaped by Oxigraph's writer)."""
+    return str(_binding_to_ox(value))
+
+
+def ntriples_text(triples: Iterable[Triple]) -> str:
+    """Triples as N-Triples, one a line (Oxigraph's writer)."""
+    return ox.serialize([ox.Triple(*_triple_to_ox(t)) for t in triples],
+                        format=ox.RdfFormat.N_TRIPLES).decode("utf-8")
+
+
+_EMPTY = ox.Store()
 _RESULTS_FORMATS = {"json": ox.QueryResultsFormat.JSON, "xml": ox.QueryResultsFormat.XML,
                     "csv": ox.QueryResultsFormat.CSV, "tsv": ox.QueryResultsFormat.TSV}
 _RDF_FORMATS = {"turtle": ox.RdfFormat.TURTLE, "ntriples": ox.RdfFormat.N_TRIPLES,

@@ -1,0 +1,404 @@
+""":class:`~kb.store.base.GraphStore` over the SPARQL 1.1 Protocol: a store on a server.
+
+``ROBOEARTH_STORE`` names the engine's query endpoint and ``ROBOEARTH_STORE_UPDATE`` its
+update endpoint. Connections are pooled and kept alive (urllib3's pool, which ``requests``
+already brings: the standard library's ``http.client`` has neither a pool nor
+thread-safe connections, and each request would pay a TCP handshake). Public answers are
+read from the socket in chunks, counted and cut off at the row limit or the deadline
+while the engine is still sending them.
+
+Every write the service makes is one update request, so one transaction of the engine:
+the drops and inserts of a replaced graph, and the new *shared generation*, a triple in
+the graph :data:`SERVICE_GRAPH` that every write replaces with a fresh random number in
+the same request. Every process reads it before it trusts what it keeps (answers, for
+example), so a write through any process makes every other process's copies stale at
+once; the number is random, so two writers never make the same one.
+
+Where the engines differ (this is the one place that says so):
+
+===================  ==============================  =====================================
+                     Oxigraph server (0.5)           Virtuoso 7.2 (Debian)
+===================  ==============================  =====================================
+union default graph  per query: ``union-default-     always: a query without a dataset
+                     graph`` parameter, sent when    reads every graph, Virtuoso's own
+                     the service wants the union     ``virtrdf#`` graph (its schema)
+                                                     included; hidden from
+                                                     :meth:`graph_names` and export
+blank nodes          ``INSERT DATA`` keeps labels    no blank node in ``INSERT DATA`` and no
+                     within one request, across      template of several graphs: one
+                     graphs; answers give stable     ``INSERT {…} WHERE {}`` per graph, so a
+                     internal ids                    blank node shared by two graphs of one
+                                                     write becomes two; ids ``nodeID://b…``
+literals             kept as written                 ``xsd:dateTime`` rewritten to ``Z``
+                                                     (same value, other lexical form)
+one update request   one transaction (repeatable     one commit at the end of the request;
+                     read: readers never see half)   a request that fails half-way may
+                                                     leave its first operations applied
+query time limit     ``--timeout-s`` of the server   ``MaxQueryExecutionTime`` in
+                     (the query is stopped)          ``virtuoso.ini`` (the engine may
+                                                     answer partially: the service's own
+                                                     deadline is the socket timeout)
+result formats       standard TSV, JSON, N-Triples   JSON with ``typed-literal``, ASK as a
+                                                     row ``__ASK_RETVAL``; TSV not
+                                                     standard, so answers come as JSON
+update endpoint      ``/update`` only takes updates  ``/sparql`` runs updates sent as a
+                     (``/query`` refuses them)       query: the public endpoint must use a
+                                                     user without ``SPARQL_UPDATE``
+===================  ==============================  =====================================
+
+The engine is told by the ``Server`` header of its first answer.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import secrets
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from urllib.parse import urlencode
+
+import urllib3
+from rdflib import BNode, Literal, URIRef
+
+from kb.errors import BadInput, QueryTimeout, RoboEarthError
+from kb.sparql.checks import answers_a_graph, calls_a_service, looks_like_update, states_its_dataset, where_group_start
+from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
+from kb.store.base import Binding, QueryResult, Rows, Term, Triple
+from kb.store.oxigraph import binding_text, check_is_one_query, convert_answer, ntriples_text, parse_rdf
+
+#: The graph of the service's own state: the shared generation. Not knowledge: it is left
+#: out of :meth:`SparqlHttpStore.graph_names` and of exports.
+SERVICE_GRAPH = "urn:roboearth:service"
+_GENERATION = f"<{SERVICE_GRAPH}> <urn:roboearth:generation>"
+#: A graph that never holds anything: the default graph of a query given named graphs only.
+_EMPTY_GRAPH = "urn:roboearth:empty"
+#: Graphs an engine keeps for itself, hidden from the graph list.
+_ENGINE_GRAPHS = {"virtuoso": {"http://www.openlinksw.com/schemas/virtrdf#"}}
+#: Virtuoso's built-in functions, callable from SPARQL by IRI: not for public queries.
+_ENGINE_BUILTINS = re.compile(r"<\s*(bif|sql):|\b(bif|sql):[A-Za-z_]", re.IGNORECASE)
+_XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
+_CHUNK = 64 * 1024
+
+
+class SparqlHttpStore:
+    """:class:`GraphStore` on a SPARQL 1.1 server (Oxigraph server, Virtuoso).
+
+    Parameters
+    ----------
+    query_url, update_url:
+        The engine's query and update endpoints (``update_url`` defaults to ``query_url``).
+    timeout:
+        Seconds any one request may take (public queries use their own time limit).
+    connections:
+        Most connections kept open per endpoint host (more threads wait for one).
+    """
+
+    def __init__(self, query_url: str, update_url: str | None = None, *, timeout: float = 60.0,
+                 connections: int = 16) -> None:
+        if not query_url.startswith(("http://", "https://")):
+            raise BadInput(f"the store's query endpoint must be an http(s) URL, got {query_url!r}",
+                           code="bad_setting")
+        self.query_url = query_url
+        self.update_url = update_url or query_url
+        self.path = None  # not on this machine's disk: no query workers read it
+        self._timeout = timeout
+        self._pool = urllib3.PoolManager(num_pools=4, maxsize=connections, block=False,
+                                         retries=False, timeout=urllib3.Timeout(total=timeout))
+        self._engine: str | None = None
+        self._engine_lock = threading.Lock()
+
+    # -- the engine ---------------------------------------------------------------------
+
+    @property
+    def engine(self) -> str:
+        """``oxigraph``, ``virtuoso`` or ``sparql`` (any other), from the ``Server`` header."""
+        if self._engine is None:
+            with self._engine_lock:
+                if self._engine is None:
+                    response = self._send(self.query_url, {"query": "ASK {}"}, "application/sparql-results+json")
+                    server = response.headers.get("Server", "").lower()
+                    response.drain_conn()
+                    response.release_conn()
+                    self._engine = next((name for name in ("oxigraph", "virtuoso") if name in server), "sparql")
+        return self._engine
+
+    @property
+    def generation(self) -> int:
+        """The shared generation: a random number every write through any process replaces."""
+        rows = self._select(f"SELECT ?generation WHERE {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} ?generation }} }}",
+                            union=False)
+        values = [int(row["generation"]) for row in rows if "generation" in row]
+        return values[0] if len(values) == 1 else 0
+
+    # -- writes: each one update request ------------------------------------------------
+
+    def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        self._write([], {graph: list(triples)})
+
+    def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        self.replace_graphs({graph: triples})
+
+    def replace_graphs(self, graphs: Mapping[str, Iterable[Triple]]) -> None:
+        # Serialised before anything is sent: a failure while reading the triples changes nothing.
+        graphs = {graph: list(triples) for graph, triples in graphs.items()}
+        if graphs:
+            self._write([f"DROP SILENT GRAPH {binding_text(URIRef(graph))}" for graph in graphs], graphs)
+
+    def drop_graph(self, graph: str) -> None:
+        self._write([f"DROP SILENT GRAPH {binding_text(URIRef(graph))}"], {})
+
+    def update(self, text: str) -> None:
+        self._post_update(text.rstrip().rstrip(";") + " ;\n" + self._new_generation())
+
+    def _write(self, operations: list[str], inserts: Mapping[str, list[Triple]]) -> None:
+        blocks = [f"GRAPH {binding_text(URIRef(graph))} {{\n{ntriples_text(triples)}}}\n"
+                  for graph, triples in inserts.items() if triples]
+        if blocks and self.engine == "virtuoso":
+            # Virtuoso takes no blank node in INSERT DATA, and fails on a template of
+            # several graphs: one template per graph (a blank node is then one per graph).
+            operations = operations + [f"INSERT {{\n{block}}} WHERE {{}}" for block in blocks]
+        elif blocks:
+            # One block, so a blank node shared by two graphs stays one node.
+            operations = operations + ["INSERT DATA {\n" + "".join(blocks) + "}"]
+        self._post_update(" ;\n".join(operations + [self._new_generation()]))
+
+    @staticmethod
+    def _new_generation() -> str:
+        return (f"DELETE WHERE {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} ?old }} }} ;\n"
+                f"INSERT DATA {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} {secrets.randbits(62) + 1} }} }}")
+
+    def _post_update(self, text: str) -> None:
+        response = self._send(self.update_url, {"update": text}, "*/*")
+        response.drain_conn()
+        response.release_conn()
+
+    # -- reads ----------------------------------------------------------------------------
+
+    def query(self, text: str, bindings: Mapping[str, Binding] | None = None, *,
+              union_default_graph: bool = True,
+              default_graphs: Sequence[str] | None = None,
+              named_graphs: Sequence[str] | None = None) -> QueryResult:
+        """Run a query; ``bindings`` become one ``VALUES`` row at the start of its ``WHERE``
+        group, which binds them before anything else is matched, as Oxigraph's
+        substitutions do (a trailing ``VALUES`` would do for SELECT only: Virtuoso refuses
+        it elsewhere). Each value is written by Oxigraph's term writer, so it stays a term."""
+        if bindings:
+            start = where_group_start(text)
+            if start is None:
+                raise ValueError("a query with bindings needs a WHERE { … } group")
+            names = list(bindings)
+            values = (" VALUES (" + " ".join(f"?{name}" for name in names) + ") { ("
+                      + " ".join(binding_text(bindings[name]) for name in names) + ") } ")
+            text = text[:start] + values + text[start:]
+        fields = self._dataset(union_default_graph, default_graphs, named_graphs)
+        # Asked by form: Virtuoso answers a CONSTRUCT in JSON when JSON is acceptable at all.
+        response = self._send(self.query_url, {"query": text, **fields},
+                              "application/n-triples" if answers_a_graph(text) else "application/sparql-results+json")
+        body = _read_all(response)
+        if _media_type(response) == "application/n-triples":
+            return parse_rdf(body, "ntriples")
+        return _solutions_from_json(body)
+
+    def _select(self, text: str, *, union: bool) -> Rows:
+        result = self.query(text, union_default_graph=union)
+        assert isinstance(result, Rows)
+        return result
+
+    def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
+               default_graphs: Sequence[str] | None = None,
+               named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
+        """Run a public, read-only query on the engine and serialise its answer.
+
+        The same checks and errors as :meth:`kb.store.oxigraph.OxigraphStore.answer`. The
+        answer is read as the engine sends it, and the request abandoned (its connection
+        closed) at ``row_limit`` rows or at ``time_limit`` seconds, whichever comes first;
+        the engine's own time limit stops its work.
+        """
+        if looks_like_update(text):
+            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
+                           code="update_refused")
+        if calls_a_service(text):
+            raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
+                           code="service_refused")
+        # One parse by Oxigraph, which never evaluates it here: the text is one SPARQL
+        # query (not an update the keyword check missed: Virtuoso's endpoint would run it),
+        # and a syntax error reads the same as on the embedded store.
+        check_is_one_query(text, base_iri)
+        if _ENGINE_BUILTINS.search(text):
+            raise BadInput("the engine's own functions (bif:, sql:) are not allowed here",
+                           code="builtin_refused")
+        if named_graphs is not None and default_graphs is None:
+            default_graphs = [_EMPTY_GRAPH]  # Protocol 2.1.4: named graphs only, empty default
+        union = default_graphs is None and not states_its_dataset(text)
+        fields = self._dataset(union, default_graphs, named_graphs)
+        if base_iri is not None and self.engine == "oxigraph":
+            text = f"BASE <{base_iri}>\n{text}"
+        deadline = time.monotonic() + time_limit
+        # Line formats, so that rows are counted as they arrive (Virtuoso's TSV is not
+        # standard: it answers solutions as JSON, counted after reading).
+        accept = ("application/n-triples" if answers_a_graph(text)
+                  else "application/sparql-results+json" if self.engine == "virtuoso"
+                  else "text/tab-separated-values")
+        try:
+            response = self._send(self.query_url, {"query": text, **fields}, accept,
+                                  timeout=urllib3.Timeout(connect=min(time_limit, 5.0), read=time_limit))
+        except _EngineTimeout:
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        media_type = _media_type(response)
+        kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
+        name = formats.get(kind)
+        if name is None:
+            response.release_conn()
+            raise not_acceptable_for(kind)
+        # The first TSV line is the header; N-Triples has none.
+        # JSON is counted once decoded (its lines are not rows).
+        max_lines = (row_limit + (media_type == "text/tab-separated-values")
+                     if media_type != "application/sparql-results+json" else None)
+        try:
+            body = _read_limited(response, max_lines, deadline)
+        except _TooManyLines:
+            raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                           code="too_many_rows") from None
+        if media_type == "application/sparql-results+json":
+            rows = _solutions_from_json(body)
+            if isinstance(rows, bool):
+                return convert_answer(None, SOLUTIONS, name, boolean=rows)
+            if len(rows) > row_limit:
+                raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                               code="too_many_rows")
+            return convert_answer(_rows_as_tsv(rows), SOLUTIONS, name)
+        if media_type == "text/tab-separated-values":
+            if body.strip() in (b"true", b"false"):  # ASK in TSV: one word, no header
+                return convert_answer(None, SOLUTIONS, name, boolean=body.strip() == b"true")
+            return convert_answer(body, SOLUTIONS, name)
+        return convert_answer(body, GRAPH, name)
+
+    def graph_names(self) -> list[str]:
+        hidden = _ENGINE_GRAPHS.get(self.engine, set()) | {SERVICE_GRAPH}
+        rows = self._select("SELECT DISTINCT ?g WHERE { GRAPH ?g { ?s ?p ?o } }", union=False)
+        return [str(row["g"]) for row in rows if isinstance(row.get("g"), URIRef) and str(row["g"]) not in hidden]
+
+    def close(self) -> None:
+        self._pool.clear()
+
+    # -- the protocol -------------------------------------------------------------------------
+
+    def _dataset(self, union: bool, default_graphs, named_graphs) -> dict:
+        fields: dict = {}
+        if default_graphs is not None:
+            fields["default-graph-uri"] = [str(g) for g in default_graphs]
+        elif union and self.engine == "oxigraph":
+            fields["union-default-graph"] = ""
+        elif not union and self.engine == "virtuoso" and named_graphs is None:
+            # Virtuoso has no separate default graph: the union is all there is.
+            pass
+        if named_graphs is not None:
+            fields["named-graph-uri"] = [str(g) for g in named_graphs]
+        return fields
+
+    def _send(self, url: str, fields: dict, accept: str, *, timeout=None):
+        body = urlencode(fields, doseq=True).encode("utf-8")
+        try:
+            response = self._pool.request(
+                "POST", url, body=body, preload_content=False, timeout=timeout,
+                headers={"Content-Type": "application/x-www-form-urlencoded", "Accept": accept})
+        except urllib3.exceptions.ReadTimeoutError:
+            raise _EngineTimeout() from None
+        except urllib3.exceptions.HTTPError as error:
+            raise RoboEarthError(f"the store at {url} cannot be reached: {error}",
+                                 code="store_unavailable") from None
+        if response.status >= 400:
+            message = _read_all(response)[:400].decode("utf-8", "replace").strip()
+            if response.status in (400, 406, 415) or "syntax" in message.lower() or "SP030" in message:
+                raise BadInput(f"the store refused the request: {message}", code="sparql_syntax")
+            if response.status in (408, 503, 504) or "timeout" in message.lower():
+                raise QueryTimeout("the query ran past the time limit and was stopped")
+            raise RoboEarthError(f"the store at {url} failed ({response.status}): {message}",
+                                 code="store_failed")
+        return response
+
+
+class _EngineTimeout(Exception):
+    pass
+
+
+class _TooManyLines(Exception):
+    pass
+
+
+def _media_type(response) -> str:
+    return response.headers.get("Content-Type", "").split(";")[0].strip().lower()
+
+
+def _read_all(response) -> bytes:
+    try:
+        return response.read()
+    finally:
+        response.release_conn()
+
+
+def _read_limited(response, max_lines: int | None, deadline: float) -> bytes:
+    """The body, read chunk by chunk; past ``max_lines`` lines (if given) or ``deadline``
+    the connection is closed (so the engine stops sending) and the query refused."""
+    chunks, lines = [], 0
+    try:
+        while True:
+            try:
+                chunk = response.read(_CHUNK)
+            except urllib3.exceptions.ReadTimeoutError:
+                raise QueryTimeout("the query ran past the time limit and was stopped") from None
+            if not chunk:
+                break
+            lines += chunk.count(b"\n")
+            if max_lines is not None and lines > max_lines:
+                raise _TooManyLines()
+            if time.monotonic() > deadline:
+                raise QueryTimeout("the query ran past the time limit and was stopped")
+            chunks.append(chunk)
+    except BaseException:
+        response.close()  # never handed back to the pool half-read
+        raise
+    response.release_conn()
+    return b"".join(chunks)
+
+
+def _solutions_from_json(body: bytes) -> QueryResult:
+    """SPARQL JSON results (with Virtuoso's ``typed-literal``) as rows or a boolean."""
+    decoded = json.loads(body)
+    if "boolean" in decoded:
+        return bool(decoded["boolean"])
+    variables = list(decoded.get("head", {}).get("vars", []))
+    bindings = decoded.get("results", {}).get("bindings", [])
+    if variables == ["__ASK_RETVAL"]:  # Virtuoso's ASK: one row, 1 or 0
+        return any(binding.get("__ASK_RETVAL", {}).get("value") == "1" for binding in bindings)
+    rows = Rows(variables)
+    for binding in bindings:
+        rows.rows.append({name: _term_from_json(value) for name, value in binding.items()})
+    return rows
+
+
+def _term_from_json(value: dict) -> Term:
+    kind = value.get("type")
+    if kind == "uri":
+        return URIRef(value["value"])
+    if kind == "bnode":
+        return BNode(value["value"].removeprefix("nodeID://"))
+    if "xml:lang" in value:
+        return Literal(value["value"], lang=value["xml:lang"])
+    datatype = value.get("datatype")
+    if datatype is None or datatype == _XSD_STRING:
+        return Literal(value["value"])
+    return Literal(value["value"], datatype=URIRef(datatype))
+
+
+def _rows_as_tsv(rows: Rows) -> bytes:
+    """Rows as SPARQL TSV (lossless), the text :func:`convert_answer` reads."""
+    lines = ["\t".join(f"?{name}" for name in rows.variables)]
+    for row in rows:
+        lines.append("\t".join(binding_text(row[name]) if name in row else "" for name in rows.variables))
+    return ("\n".join(lines) + "\n").encode("utf-8")
+
+
+__all__ = ["SERVICE_GRAPH", "SparqlHttpStore"]
