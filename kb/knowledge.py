@@ -11,6 +11,7 @@ from typing import TypeVar
 from kb.blobs import BlobStore
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
+from kb.locks import SharedLock
 from kb.sparql.named import NamedQuery, load_named_queries
 from kb.sparql.workers import QueryJob, QueryWorkerPool
 from kb.sparql.results import Answer, negotiate
@@ -60,9 +61,9 @@ class KnowledgeBase:
         self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
         #: Held around every check-then-write of a resource (does it exist? then store it),
-        #: so two uploads of one uid cannot both pass the check. One process writes the
-        #: store (pyoxigraph's on-disk store admits one), so a lock in it is enough.
-        self.writing = threading.RLock()
+        #: so two uploads of one uid cannot both pass the check, in this process or in any
+        #: other that shares the data folder (several processes on a remote store).
+        self.writing = SharedLock(data / "locks" / "writing.lock")
         self._components: dict = {}
         self._components_lock = threading.Lock()
         self._query_workers: QueryWorkerPool | None = None

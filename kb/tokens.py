@@ -1,7 +1,8 @@
 """Write tokens: ``roboearth token create NAME`` prints one once; only its sha256 is kept.
 
 Tokens are credentials, not knowledge, so they live in ``<data>/tokens.json`` beside
-the store rather than in it (where a public SPARQL query could read their hashes).
+the store rather than in it (where a public SPARQL query could read their hashes). With a
+remote store, every service process names the same data folder, so they share the tokens.
 The file is rewritten atomically; the server rereads it when it changes, so a token
 created or revoked from the command line takes effect without a restart.
 """
@@ -15,12 +16,12 @@ import json
 import os
 import secrets
 import tempfile
-import threading
 from datetime import datetime, timezone
 from pathlib import Path
 
 from kb.errors import Conflict, CorruptData, Forbidden, NotFound, Unauthorized
 from kb.identifiers import check_uid
+from kb.locks import SharedLock
 
 
 def _digest(token: str) -> str:
@@ -32,7 +33,9 @@ class TokenRegistry:
 
     def __init__(self, data_dir: str | Path) -> None:
         self.path = Path(data_dir) / "tokens.json"
-        self._lock = threading.Lock()
+        # Every process that shares the data folder rereads the file when it changes, and
+        # a create or revoke (read, change, replace) runs in one process at a time.
+        self._lock = SharedLock(Path(data_dir) / "locks" / "tokens.lock")
         self._cache: tuple[float, dict] | None = None
 
     def create(self, name: str) -> str:

@@ -20,6 +20,21 @@ def data(tmp_path):
 
 
 @pytest.fixture
+def store_env(store_kind, engine_servers):
+    """The environment of a service whose store is of each kind (a server is emptied first)."""
+    if store_kind == "embedded":
+        return {}
+    engine = engine_servers(store_kind)
+    from kb.store.sparql_http import SparqlHttpStore
+    from tests import engines
+
+    store = SparqlHttpStore(engine.query_url, engine.update_url)
+    engines.clear(store)
+    store.close()
+    return {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url}
+
+
+@pytest.fixture
 def token(data):
     return cli("token", "create", "e2e", "--data", str(data)).strip()
 
@@ -28,10 +43,13 @@ def by_kind(answer):
     return {entry["kind"]: entry for entry in answer["maps"]}
 
 
-def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
+def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path, store_env, store_kind):
+    if store_kind == "virtuoso":
+        pytest.xfail("Virtuoso's SPARQL compiler runs out of memory (SP030) on the PR2's one-request "
+                     "write of ~9,400 triples (kb/store/sparql_http.py's table)")
     geb079 = shared_file("octomaps/geb079.bt").read_bytes()
     pr2 = shared_file("srdl/knowrob_indigo/PR2.owl").read_bytes()
-    with ServiceServer(data) as server:
+    with ServiceServer(data, env=store_env) as server:
         status, body = server.upload("/api/environments", {"uid": "geb079", "label": "FR-079 corridor"},
                                      {"octomap": ("geb079.bt", geb079)}, token)
         assert status == 201, body
@@ -70,7 +88,7 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
         assert second_maps["navigation"]["id"] != maps["navigation"]["id"]
         assert second_maps["navigation"]["generated"] is True
 
-    with ServiceServer(data) as server:
+    with ServiceServer(data, env=store_env) as server:
         status, after = server.json("POST", "/api/map-requests", {"environment": "geb079", "robot": "lower"})
         assert status == 200
         assert {e["id"] for e in after["maps"]} == {e["id"] for e in second["maps"]}
@@ -80,9 +98,9 @@ def test_geb079_and_the_pr2_end_to_end(data, token, tmp_path):
         assert sorted(localization["robots"]) == ["lower", "pr2"]
 
 
-def test_killing_the_server_in_the_middle_of_an_upload_stores_nothing(data, token):
+def test_killing_the_server_in_the_middle_of_an_upload_stores_nothing(data, token, store_env):
     geb079 = shared_file("octomaps/geb079.bt").read_bytes()
-    server = ServiceServer(data).start()
+    server = ServiceServer(data, env=store_env).start()
     try:
         body, content_type = multipart({"uid": "half"}, {"octomap": ("geb079.bt", geb079)})
         connection = socket.create_connection(("127.0.0.1", server.port), timeout=10)
@@ -94,11 +112,11 @@ def test_killing_the_server_in_the_middle_of_an_upload_stores_nothing(data, toke
         connection.close()
     finally:
         server.stop()
-    with ServiceServer(data) as server:
+    with ServiceServer(data, env=store_env) as server:
         assert json.loads(server.get("/api/environments")) == []
         status, body = server.upload("/api/environments", {"uid": "half"}, {"octomap": ("geb079.bt", geb079)},
                                      token)
         assert status == 201, body
-    with ServiceServer(data) as server:
+    with ServiceServer(data, env=store_env) as server:
         record = json.loads(server.get("/api/environments/half"))
         assert record["octomap"]["parameters"]["leaves"] > 0

@@ -20,6 +20,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
@@ -29,6 +30,7 @@ from kb.errors import BadInput, Conflict
 from kb.mapping.grid import band_layers, layer_index, project_layers
 from kb.identifiers import check_uid
 from kb.knowledge import KnowledgeBase
+from kb.locks import SharedLock
 from kb.literals import double, integer, now_literal
 from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, software_agent,
                              store_grid_files)
@@ -108,8 +110,11 @@ class MapService:
     def __init__(self, knowledge_base: KnowledgeBase) -> None:
         self.kb = knowledge_base
         # Striped: a map's lock is one of a fixed few, chosen by its id (a hash), so the
-        # locks do not grow with the maps. Only one is held at a time: no deadlock.
-        self._map_locks = [threading.Lock() for _ in range(_MAP_LOCKS)]
+        # locks do not grow with the maps. Only one is held at a time: no deadlock. They
+        # hold across the processes that share the data folder (kb/locks.py), so a map is
+        # made once however many processes serve the store.
+        folder = Path(knowledge_base.settings.data) / "locks"
+        self._map_locks = [SharedLock(folder / f"maps-{stripe:02d}.lock") for stripe in range(_MAP_LOCKS)]
         self._octomaps: OrderedDict[str, OctoMap] = OrderedDict()
         self._octomaps_lock = threading.Lock()
         self._answers: OrderedDict[tuple, tuple[int, dict]] = OrderedDict()
@@ -280,7 +285,7 @@ class MapService:
             self._make(planned, facts, octomap_record, robot_iri)
             return read_map(self.kb, planned.map_id), True
 
-    def _lock_for(self, map_id: str) -> threading.Lock:
+    def _lock_for(self, map_id: str) -> SharedLock:
         return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]
 
     def _make(self, planned: _Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:

@@ -41,6 +41,10 @@ query time limit     ``--timeout-s`` of the server   ``MaxQueryExecutionTime`` i
 result formats       standard TSV, JSON, N-Triples   JSON with ``typed-literal``, ASK as a
                                                      row ``__ASK_RETVAL``; TSV not
                                                      standard, so answers come as JSON
+size of one write    any                             the SPARQL compiler runs out of memory
+                                                     (SP030) on a template of ~9,000
+                                                     triples: a KnowRob PR2 cannot be
+                                                     registered in one request
 update endpoint      ``/update`` only takes updates  ``/sparql`` runs updates sent as a
                      (``/query`` refuses them)       query: the public endpoint must use a
                                                      user without ``SPARQL_UPDATE``
@@ -153,13 +157,18 @@ class SparqlHttpStore:
         self._post_update(text.rstrip().rstrip(";") + " ;\n" + self._new_generation())
 
     def _write(self, operations: list[str], inserts: Mapping[str, list[Triple]]) -> None:
+        if self.engine == "virtuoso":
+            # Virtuoso takes no blank node in INSERT DATA, fails on a template of several
+            # graphs and refuses one label in two templates: one template per graph, its
+            # blank nodes relabelled apart (a blank node is then one per graph).
+            operations = operations + [
+                f"INSERT {{\nGRAPH {binding_text(URIRef(graph))} {{\n{ntriples_text(_apart(triples, index))}}}\n}} WHERE {{}}"
+                for index, (graph, triples) in enumerate(inserts.items()) if triples]
+            self._post_update(" ;\n".join(operations + [self._new_generation()]))
+            return
         blocks = [f"GRAPH {binding_text(URIRef(graph))} {{\n{ntriples_text(triples)}}}\n"
                   for graph, triples in inserts.items() if triples]
-        if blocks and self.engine == "virtuoso":
-            # Virtuoso takes no blank node in INSERT DATA, and fails on a template of
-            # several graphs: one template per graph (a blank node is then one per graph).
-            operations = operations + [f"INSERT {{\n{block}}} WHERE {{}}" for block in blocks]
-        elif blocks:
+        if blocks:
             # One block, so a blank node shared by two graphs stays one node.
             operations = operations + ["INSERT DATA {\n" + "".join(blocks) + "}"]
         self._post_update(" ;\n".join(operations + [self._new_generation()]))
@@ -326,6 +335,13 @@ class _EngineTimeout(Exception):
 
 class _TooManyLines(Exception):
     pass
+
+
+def _apart(triples: list[Triple], index: int) -> list[Triple]:
+    """``triples`` with every blank node label suffixed by the graph's ``index``."""
+    def relabel(term):
+        return BNode(f"{term}g{index}") if isinstance(term, BNode) else term
+    return [(relabel(s), p, relabel(o)) for s, p, o in triples]
 
 
 def _media_type(response) -> str:
