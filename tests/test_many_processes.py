@@ -1,0 +1,205 @@
+"""Two service processes on one Oxigraph server, behind haproxy with deploy/haproxy.cfg.
+
+What one process keeps (answers, tokens) is never served stale after a write through the
+other; 16 identical requests over both make each map once; a SIGKILL of one process while
+it makes maps loses nothing, leaves nothing half-made, and the other keeps answering.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from kb.service.demo import demo_octomap_bytes
+from kb.store.sparql_http import SparqlHttpStore
+from kb.tokens import TokenRegistry
+from tests import engines
+from tests.conftest import REPOSITORY, shared_file
+from tests.live_server import descendants, free_port, running_server
+from tests.robots_for_tests import mobile_robot_urdf
+from tests.service_client import multipart
+
+
+def call(url: str, method: str = "GET", body: bytes | None = None, headers: dict | None = None):
+    request = urllib.request.Request(url, data=body, method=method, headers=headers or {})
+    try:
+        with urllib.request.urlopen(request, timeout=120) as response:
+            return response.status, response.read()
+    except urllib.error.HTTPError as error:
+        return error.code, error.read()
+
+
+def upload(url: str, fields: dict, files: dict, token: str):
+    body, content_type = multipart(fields, files)
+    status, answer = call(url, "POST", body, {"Content-Type": content_type, "Authorization": f"Bearer {token}"})
+    return status, json.loads(answer)
+
+
+def map_request(url: str, robot: str, environment: str = "ward"):
+    status, body = call(url + "/api/map-requests", "POST",
+                        json.dumps({"environment": environment, "robot": robot}).encode(),
+                        {"Content-Type": "application/json"})
+    return status, json.loads(body)
+
+
+def by_kind(answer: dict) -> dict:
+    return {entry["kind"]: entry for entry in answer["maps"]}
+
+
+def without_generated(answer: dict) -> dict:
+    return {**answer, "maps": [{k: v for k, v in entry.items() if k != "generated"} for entry in answer["maps"]]}
+
+
+@pytest.fixture
+def remote(engine_servers, tmp_path):
+    engine = engine_servers("oxigraph-server")
+    store = SparqlHttpStore(engine.query_url, engine.update_url)
+    engines.clear(store)
+    yield engine, store
+    store.close()
+
+
+@pytest.fixture
+def proxy(tmp_path):
+    """haproxy with the repository's config, in front of two backends named by the test."""
+    if shutil.which("haproxy") is None:
+        if engines.required():
+            pytest.fail("haproxy is not installed (required under ROBOEARTH_REQUIRE_SHARED=1 / CI)")
+        pytest.skip("haproxy is not installed (apt-get install haproxy)")
+    started = []
+
+    def start(backend_one: str, backend_two: str) -> str:
+        port = free_port()
+        env = {**os.environ, "ROBOEARTH_PROXY_BIND": f"127.0.0.1:{port}",
+               "ROBOEARTH_BACKEND_1": backend_one, "ROBOEARTH_BACKEND_2": backend_two}
+        with (tmp_path / "haproxy.log").open("wb") as log:
+            process = subprocess.Popen(["haproxy", "-db", "-f", str(REPOSITORY / "deploy" / "haproxy.cfg")],
+                                       env=env, stdout=log, stderr=subprocess.STDOUT)
+        started.append(process)
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 20
+        while call_ok(url + "/healthz") is False:
+            assert process.poll() is None, (tmp_path / "haproxy.log").read_text()
+            assert time.monotonic() < deadline, "haproxy did not start"
+            time.sleep(0.1)
+        return url
+
+    yield start
+    for process in started:
+        process.terminate()
+        process.wait(10)
+
+
+def call_ok(url: str) -> bool:
+    try:
+        return call(url)[0] == 200
+    except OSError:
+        return False
+
+
+def test_two_processes_share_the_store_the_tokens_and_fresh_answers(remote, proxy, tmp_path):
+    engine, store = remote
+    data = tmp_path / "data"
+    env = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
+           "ROBOEARTH_QUERY_WORKERS": "0"}
+    with running_server(data, tmp_path / "one.log", environment=env, gunicorn=True) as one, \
+            running_server(data, tmp_path / "two.log", environment=env, gunicorn=True) as two:
+        # A token made after both started works on both: they read the same token file.
+        token = TokenRegistry(data).create("fleet")
+        status, body = upload(one.url + "/api/environments", {"uid": "ward", "label": "Ward"},
+                              {"octomap": ("ward.bt", demo_octomap_bytes())}, token)
+        assert status == 201, body
+        status, body = upload(two.url + "/api/robots", {"uid": "low"},
+                              {"description": ("low.urdf", mobile_robot_urdf("low", 0.3, 1.2))}, token)
+        assert status == 201, body
+
+        # Process two keeps its answer; a new OctoMap revision through process one makes it stale.
+        status, first = map_request(two.url, "low")
+        assert status == 200, first
+        status, again = map_request(two.url, "low")
+        assert without_generated(again) == without_generated(first)
+        assert not any(entry["generated"] for entry in again["maps"])
+        geb079 = shared_file("octomaps/geb079.bt").read_bytes()
+        status, body = upload(one.url + "/api/environments/ward/octomaps", {}, {"octomap": ("geb079.bt", geb079)},
+                              token)
+        assert status == 201, body
+        status, after = map_request(two.url, "low")
+        assert status == 200, after
+        assert by_kind(after)["octomap"]["id"] != by_kind(first)["octomap"]["id"]
+        assert by_kind(after)["octomap"]["files"]["bt"]["sha256"] == hashlib.sha256(geb079).hexdigest()
+        assert by_kind(after)["localization"]["generated"] is True
+
+        # A token revoked through the command line is refused by both at once.
+        TokenRegistry(data).revoke("fleet")
+        for server in (one, two):
+            status, body = upload(server.url + "/api/robots", {"uid": "late"},
+                                  {"description": ("late.urdf", mobile_robot_urdf("late", 0.5, 1.0))}, token)
+            assert status == 403, body
+
+        # 16 identical requests for a new robot shape, spread over both by haproxy.
+        registry = TokenRegistry(data)
+        token = registry.create("second")
+        status, body = upload(one.url + "/api/robots", {"uid": "tall"},
+                              {"description": ("tall.urdf", mobile_robot_urdf("tall", 0.9, 1.9))}, token)
+        assert status == 201, body
+        front = proxy(one.url.removeprefix("http://"), two.url.removeprefix("http://"))
+        with ThreadPoolExecutor(16) as pool:
+            answers = list(pool.map(lambda _: map_request(front, "tall"), range(16)))
+        assert all(status == 200 for status, _ in answers), answers
+        bodies = [body for _, body in answers]
+        assert all(without_generated(body) == without_generated(bodies[0]) for body in bodies)
+        for kind in ("localization", "navigation"):
+            assert sum(by_kind(body)[kind]["generated"] for body in bodies) == 1
+        assert _maps_of(store, by_kind(bodies[0])["octomap"]["iri"]) == {
+            "localization": 2, "navigation": 2}  # low's and tall's: one individual each
+
+        # SIGKILL of process one while it makes maps for yet another shape: process two
+        # keeps answering, and the maps come out whole, once.
+        status, body = upload(two.url + "/api/robots", {"uid": "mid"},
+                              {"description": ("mid.urdf", mobile_robot_urdf("mid", 0.6, 1.5))}, token)
+        assert status == 201, body
+        worker = descendants(one.pid)[0]
+        with ThreadPoolExecutor(1) as pool:
+            pending = pool.submit(map_request, one.url, "mid")
+            time.sleep(0.05)
+            os.kill(worker, signal.SIGKILL)
+            try:
+                pending.result()
+            except OSError:
+                pass  # the connection died with the process
+        status, answer = map_request(front, "mid")
+        assert status == 200, answer
+        for kind in ("localization", "navigation"):
+            entry = by_kind(answer)[kind]
+            status, pgm = call(front + entry["links"]["pgm"])
+            assert status == 200 and hashlib.sha256(pgm).hexdigest() == entry["files"]["pgm"]["sha256"]
+        assert _maps_of(store, by_kind(answer)["octomap"]["iri"]) == {"localization": 3, "navigation": 3}
+        status, _ = call(two.url + "/healthz")
+        assert status == 200
+
+
+def _maps_of(store: SparqlHttpStore, octomap_iri: str) -> dict[str, int]:
+    """How many map individuals of each kind the store holds for one OctoMap revision."""
+    rows = store.query("""
+        PREFIX re: <http://www.roboearth.org/kb/mapservice#>
+        PREFIX prov: <http://www.w3.org/ns/prov#>
+        SELECT ?kind (COUNT(DISTINCT ?map) AS ?maps) WHERE {
+          GRAPH ?map { ?map re:mapKind ?kind ; prov:wasDerivedFrom ?octomap }
+        } GROUP BY ?kind""", {"octomap": _iri(octomap_iri)})
+    return {str(row["kind"]): int(row["maps"]) for row in rows}
+
+
+def _iri(text: str):
+    from rdflib import URIRef
+
+    return URIRef(text)
