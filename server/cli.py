@@ -264,3 +264,38 @@ def validate_command(files: tuple[str, ...], output_format: str) -> None:
     if output_format == "json":
         click.echo(json.dumps(results, indent=2))
     raise SystemExit(2 if unreadable else 1 if errors else 0)
+
+
+@main.command("export")
+@click.argument("folder", type=click.Path(file_okay=False))
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="Data directory.")
+def export_command(folder: str, data_dir: str | None) -> None:
+    """Write the whole knowledge base (N-Quads and the files) to an empty FOLDER."""
+    from kb.transfer import export_knowledge
+
+    with _knowledge_base(data_dir) as knowledge_base:
+        manifest = export_knowledge(knowledge_base, folder)
+    click.echo(f"exported {manifest['graphs']} graphs, {manifest['quads']} quads and "
+               f"{len(manifest['files'])} files to {folder}")
+
+
+@main.command("import")
+@click.argument("folder", type=click.Path(exists=True, file_okay=False))
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="Data directory.")
+def import_command(folder: str, data_dir: str | None) -> None:
+    """Load an export FOLDER into the store ROBOEARTH_STORE names (graphs replaced whole)."""
+    from kb.transfer import import_knowledge
+
+    with _knowledge_base(data_dir) as knowledge_base:
+        manifest = import_knowledge(knowledge_base, folder)
+    click.echo(f"imported {manifest['graphs']} graphs, {manifest['quads']} quads and "
+               f"{len(manifest['files'])} files from {folder}")
+
+
+def _knowledge_base(data_dir: str | None):
+    from contextlib import closing
+
+    from kb.knowledge import KnowledgeBase
+    from kb.settings import Settings
+
+    return closing(KnowledgeBase(Settings.load({"data": data_dir} if data_dir else {})))

@@ -363,6 +363,11 @@ def _collect(result) -> QueryResult:
             for triple in result]
 
 
+def triples_from_ox(triples) -> list[Triple]:
+    """pyoxigraph triples as triples of rdflib terms."""
+    return [(_term_from_ox(t.subject), _term_from_ox(t.predicate), _term_from_ox(t.object)) for t in triples]
+
+
 def decode_answer(answer: Answer) -> QueryResult:
     """A serialised answer in SPARQL JSON (SELECT, ASK) or N-Triples (CONSTRUCT, DESCRIBE)
     read back into rows, a boolean or triples of rdflib terms."""
