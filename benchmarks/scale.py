@@ -1,0 +1,176 @@
+"""Figures of the store on a server: /sparql through the service against the engine itself,
+and cached map requests over one and two service processes.
+
+Run from the repository root (by hand, not by CI)::
+
+    python benchmarks/scale.py [--runs 3] [--seconds 10] [--clients 8] [--data DIR]
+
+1. The 10,000 maps of ``benchmarks/sparql.py`` are copied (``oxigraph backup``) to a store
+   that ``oxigraph serve`` serves; the service (gunicorn, one process, 8 threads) runs on
+   it with ``ROBOEARTH_STORE``. The same client (``--clients`` keep-alive threads, the
+   short SELECT of ``benchmarks/sparql.py``) loads the service's /sparql and the engine's
+   /query, alternately, ``--runs`` times: requests/s and median latency, and the ratio.
+2. The demo environment and robot are stored on the server; after one map request, the
+   same request is sent by ``--clients`` threads to one process, then to two processes
+   behind haproxy (deploy/haproxy.cfg): requests/s, median and p99 latency.
+
+The embedded comparison (the service on its own store against ``oxigraph serve`` on a
+copy) is ``benchmarks/sparql.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.sparql import OXIGRAPH, load, prepare  # noqa: E402
+from kb.knowledge import KnowledgeBase  # noqa: E402
+from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
+from kb.settings import Settings  # noqa: E402
+from tests.live_server import free_port, running_server, wait_until_up  # noqa: E402
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+
+
+def engine(location: Path, log: Path) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    with log.open("wb") as output:
+        process = subprocess.Popen([str(OXIGRAPH), "serve", "--location", str(location),
+                                    "--bind", f"127.0.0.1:{port}", "--timeout-s", "10"],
+                                   stdout=output, stderr=subprocess.STDOUT)
+    wait_until_up(f"http://127.0.0.1:{port}/query?query=ASK%7B%7D", process)
+    return process, f"127.0.0.1:{port}"
+
+
+def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: int) -> None:
+    location = data / "remote-store"
+    if not location.exists():
+        subprocess.run(["cp", "-r", str(copy), str(location)], check=True)
+    process, host = engine(location, data / "engine.log")
+    try:
+        env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
+               "ROBOEARTH_QUERY_WORKERS": "0"}
+        with running_server(data / "remote-data", data / "gunicorn-remote.log", environment=env,
+                            gunicorn=True) as ours:
+            ours_host = ours.url.removeprefix("http://")
+            load(ours_host, "/sparql", clients, 1.0)
+            load(host, "/query", clients, 1.0)
+            figures: dict[str, list] = {"service": [], "engine": []}
+            for run in range(runs):
+                for name, target, path in (("service", ours_host, "/sparql"), ("engine", host, "/query")):
+                    rate, median_ms, errors = load(target, path, clients, seconds)
+                    figures[name].append((rate, median_ms))
+                    print(f"run {run + 1} {name:8s} {rate:8.0f} requests/s  median {median_ms:6.2f} ms"
+                          f"  errors {errors}", flush=True)
+    finally:
+        process.terminate()
+        process.wait(10)
+    rates = {name: statistics.median(rate for rate, _ in values) for name, values in figures.items()}
+    for name, values in figures.items():
+        print(f"{name:8s} {rates[name]:.0f} requests/s, median latency "
+              f"{statistics.median(ms for _, ms in values):.2f} ms (median of {runs} runs)")
+    print(f"ratio: {rates['service'] / rates['engine']:.2f} of the engine's throughput, remote store "
+          f"(goal >= 0.6)")
+
+
+def map_load(host_port: str, clients: int, seconds: float) -> tuple[float, float, float]:
+    body = json.dumps({"environment": DEMO_ENVIRONMENT, "robot": DEMO_ROBOT})
+    latencies: list[float] = []
+    lock = threading.Lock()
+    stop_at = time.monotonic() + seconds
+
+    def client() -> None:
+        host, port = host_port.rsplit(":", 1)
+        connection = http.client.HTTPConnection(host, int(port), timeout=30)
+        mine = []
+        while time.monotonic() < stop_at:
+            started = time.monotonic()
+            connection.request("POST", "/api/map-requests", body, {"Content-Type": "application/json"})
+            response = connection.getresponse()
+            response.read()
+            if response.status != 200:
+                raise RuntimeError(f"map request answered {response.status}")
+            mine.append(time.monotonic() - started)
+        connection.close()
+        with lock:
+            latencies.extend(mine)
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    began = time.monotonic()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    elapsed = time.monotonic() - began
+    latencies.sort()
+    return (len(latencies) / elapsed, 1000 * statistics.median(latencies),
+            1000 * latencies[int(0.99 * (len(latencies) - 1))])
+
+
+def cached_maps(data: Path, runs: int, seconds: float, clients: int) -> None:
+    process, host = engine(data / "maps-store", data / "engine-maps.log")
+    shared = data / "maps-data"
+    env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
+           "ROBOEARTH_QUERY_WORKERS": "0"}
+    try:
+        knowledge_base = KnowledgeBase(Settings.load({"data": str(shared), "store": env["ROBOEARTH_STORE"],
+                                                      "store_update": env["ROBOEARTH_STORE_UPDATE"]}, environ={}))
+        seed_demo(knowledge_base)
+        knowledge_base.close()
+        with running_server(shared, data / "one.log", environment=env, gunicorn=True) as one, \
+                running_server(shared, data / "two.log", environment=env, gunicorn=True) as two:
+            port = free_port()
+            proxy_env = {**os.environ, "ROBOEARTH_PROXY_BIND": f"127.0.0.1:{port}",
+                         "ROBOEARTH_BACKEND_1": one.url.removeprefix("http://"),
+                         "ROBOEARTH_BACKEND_2": two.url.removeprefix("http://")}
+            with (data / "haproxy.log").open("wb") as log:
+                proxy = subprocess.Popen(["haproxy", "-db", "-f", str(REPOSITORY / "deploy" / "haproxy.cfg")],
+                                         env=proxy_env, stdout=log, stderr=subprocess.STDOUT)
+            try:
+                wait_until_up(f"http://127.0.0.1:{port}/healthz", proxy)
+                for target in (one.url, two.url):
+                    map_load(target.removeprefix("http://"), 1, 0.5)  # the first request makes the maps
+                for label, target in (("1 process ", one.url.removeprefix("http://")),
+                                      ("2 processes", f"127.0.0.1:{port}")):
+                    results = [map_load(target, clients, seconds) for _ in range(runs)]
+                    print(f"cached map requests, {label}: "
+                          f"{statistics.median(r for r, _, _ in results):.0f} requests/s, "
+                          f"median {statistics.median(m for _, m, _ in results):.2f} ms, "
+                          f"p99 {statistics.median(p for _, _, p in results):.2f} ms (median of {runs} runs)",
+                          flush=True)
+            finally:
+                proxy.terminate()
+                proxy.wait(10)
+    finally:
+        process.terminate()
+        process.wait(10)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--data", type=Path, help="Folder kept between runs (default: a new temporary one).")
+    arguments = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="roboearth-scale-") as scratch:
+        data = arguments.data or Path(scratch)
+        data.mkdir(parents=True, exist_ok=True)
+        copy = prepare(data)
+        sparql_remote(data, copy, arguments.runs, arguments.seconds, arguments.clients)
+        cached_maps(data, arguments.runs, arguments.seconds, arguments.clients)
+
+
+if __name__ == "__main__":
+    main()
