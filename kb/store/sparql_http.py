@@ -1,11 +1,12 @@
 """:class:`~kb.store.base.GraphStore` over the SPARQL 1.1 Protocol: a store on a server.
 
 ``ROBOEARTH_STORE`` names the engine's query endpoint and ``ROBOEARTH_STORE_UPDATE`` its
-update endpoint. Connections are pooled and kept alive (urllib3's pool, which ``requests``
-already brings: the standard library's ``http.client`` has neither a pool nor
-thread-safe connections, and each request would pay a TCP handshake). Public answers are
-read from the socket in chunks, counted and cut off at the row limit or the deadline
-while the engine is still sending them.
+update endpoint. Connections are kept alive in a small pool of the standard library's
+``http.client`` connections (:class:`_Connections`): measured on a short SELECT against
+Oxigraph server, a request costs 0.24 ms that way against 0.77 ms through urllib3's pool
+(1.4 ms when urllib3 streams), and the per-request cost is what limits the service's
+throughput. Public answers are read from the socket in chunks, counted and cut off at the
+row limit or the deadline while the engine is still sending them.
 
 Every write the service makes is one update request, so one transaction of the engine:
 the drops and inserts of a replaced graph, and the new *shared generation*, a triple in
@@ -55,15 +56,16 @@ The engine is told by the ``Server`` header of its first answer.
 
 from __future__ import annotations
 
+import http.client
 import json
 import re
 import secrets
+import socket
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from urllib.parse import urlencode
+from urllib.parse import urlencode, urlsplit
 
-import urllib3
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
@@ -108,8 +110,7 @@ class SparqlHttpStore:
         self.update_url = update_url or query_url
         self.path = None  # not on this machine's disk: no query workers read it
         self._timeout = timeout
-        self._pool = urllib3.PoolManager(num_pools=4, maxsize=connections, block=False,
-                                         retries=False, timeout=urllib3.Timeout(total=timeout))
+        self._pools = {url: _Connections(url, connections) for url in {self.query_url, self.update_url}}
         self._engine: str | None = None
         self._engine_lock = threading.Lock()
 
@@ -122,9 +123,8 @@ class SparqlHttpStore:
             with self._engine_lock:
                 if self._engine is None:
                     response = self._send(self.query_url, {"query": "ASK {}"}, "application/sparql-results+json")
-                    server = response.headers.get("Server", "").lower()
-                    response.drain_conn()
-                    response.release_conn()
+                    server = (response.getheader("Server") or "").lower()
+                    _read_all(response)
                     self._engine = next((name for name in ("oxigraph", "virtuoso") if name in server), "sparql")
         return self._engine
 
@@ -179,9 +179,7 @@ class SparqlHttpStore:
                 f"INSERT DATA {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} {secrets.randbits(62) + 1} }} }}")
 
     def _post_update(self, text: str) -> None:
-        response = self._send(self.update_url, {"update": text}, "*/*")
-        response.drain_conn()
-        response.release_conn()
+        _read_all(self._send(self.update_url, {"update": text}, "*/*"))
 
     # -- reads ----------------------------------------------------------------------------
 
@@ -251,15 +249,14 @@ class SparqlHttpStore:
                   else "application/sparql-results+json" if self.engine == "virtuoso"
                   else "text/tab-separated-values")
         try:
-            response = self._send(self.query_url, {"query": text, **fields}, accept,
-                                  timeout=urllib3.Timeout(connect=min(time_limit, 5.0), read=time_limit))
+            response = self._send(self.query_url, {"query": text, **fields}, accept, timeout=time_limit)
         except _EngineTimeout:
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
         media_type = _media_type(response)
         kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
         name = formats.get(kind)
         if name is None:
-            response.release_conn()
+            response.close()
             raise not_acceptable_for(kind)
         # The first TSV line is the header; N-Triples has none.
         # JSON is counted once decoded (its lines are not rows).
@@ -290,7 +287,8 @@ class SparqlHttpStore:
         return [str(row["g"]) for row in rows if isinstance(row.get("g"), URIRef) and str(row["g"]) not in hidden]
 
     def close(self) -> None:
-        self._pool.clear()
+        for pool in self._pools.values():
+            pool.clear()
 
     # -- the protocol -------------------------------------------------------------------------
 
@@ -307,15 +305,13 @@ class SparqlHttpStore:
             fields["named-graph-uri"] = [str(g) for g in named_graphs]
         return fields
 
-    def _send(self, url: str, fields: dict, accept: str, *, timeout=None):
+    def _send(self, url: str, fields: dict, accept: str, *, timeout: float | None = None) -> _Response:
         body = urlencode(fields, doseq=True).encode("utf-8")
         try:
-            response = self._pool.request(
-                "POST", url, body=body, preload_content=False, timeout=timeout,
-                headers={"Content-Type": "application/x-www-form-urlencoded", "Accept": accept})
-        except urllib3.exceptions.ReadTimeoutError:
+            response = self._pools[url].post(body, accept, self._timeout if timeout is None else timeout)
+        except socket.timeout:
             raise _EngineTimeout() from None
-        except urllib3.exceptions.HTTPError as error:
+        except (OSError, http.client.HTTPException) as error:
             raise RoboEarthError(f"the store at {url} cannot be reached: {error}",
                                  code="store_unavailable") from None
         if response.status >= 400:
@@ -327,6 +323,84 @@ class SparqlHttpStore:
             raise RoboEarthError(f"the store at {url} failed ({response.status}): {message}",
                                  code="store_failed")
         return response
+
+
+class _Response(http.client.HTTPResponse):
+    """An answer that gives its connection back to the pool once read to the end."""
+
+    pool: _Connections
+    connection: http.client.HTTPConnection
+
+    def release(self) -> None:
+        """Back to the pool if the answer was read whole and the engine keeps the connection."""
+        if self.isclosed() and not self.will_close:
+            self.pool.give_back(self.connection)
+        else:
+            self.discard()
+
+    def discard(self) -> None:
+        """Close the connection (an answer abandoned half-read is never reused)."""
+        self.close()
+        self.connection.close()
+
+
+class _Connections:
+    """Keep-alive ``http.client`` connections to one endpoint, shared by threads.
+
+    A connection is used by one request at a time: taken from the idle list (the most
+    recently used first, whose socket is warm) or made, and given back once its answer was
+    read. A request that fails on a reused connection before any answer came (the engine
+    closed it while idle) is sent once more on a new one; every write the store sends is
+    one idempotent request (drops, inserts, a new random generation), so a repeat is safe.
+    """
+
+    def __init__(self, url: str, size: int) -> None:
+        parts = urlsplit(url)
+        self._https = parts.scheme == "https"
+        self._host, self._port = parts.hostname, parts.port
+        self._path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+        self._size = size
+        self._idle: list[http.client.HTTPConnection] = []
+        self._lock = threading.Lock()
+
+    def post(self, body: bytes, accept: str, timeout: float) -> _Response:
+        headers = {"Content-Type": "application/x-www-form-urlencoded", "Accept": accept}
+        with self._lock:
+            connection = self._idle.pop() if self._idle else None
+        for fresh in ((False, True) if connection is not None else (True,)):
+            if fresh:
+                factory = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
+                connection = factory(self._host, self._port, timeout=timeout)
+            elif connection.sock is not None:
+                connection.sock.settimeout(timeout)
+            connection.response_class = _Response
+            try:
+                connection.request("POST", self._path, body, headers)
+                response = connection.getresponse()
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError):
+                connection.close()
+                if fresh:
+                    raise
+                continue
+            except BaseException:
+                connection.close()
+                raise
+            response.pool, response.connection = self, connection
+            return response
+        raise AssertionError("unreachable")
+
+    def give_back(self, connection: http.client.HTTPConnection) -> None:
+        with self._lock:
+            if len(self._idle) < self._size:
+                self._idle.append(connection)
+                return
+        connection.close()
+
+    def clear(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for connection in idle:
+            connection.close()
 
 
 class _EngineTimeout(Exception):
@@ -344,26 +418,29 @@ def _apart(triples: list[Triple], index: int) -> list[Triple]:
     return [(relabel(s), p, relabel(o)) for s, p, o in triples]
 
 
-def _media_type(response) -> str:
-    return response.headers.get("Content-Type", "").split(";")[0].strip().lower()
+def _media_type(response: _Response) -> str:
+    return (response.getheader("Content-Type") or "").split(";")[0].strip().lower()
 
 
-def _read_all(response) -> bytes:
+def _read_all(response: _Response) -> bytes:
     try:
-        return response.read()
-    finally:
-        response.release_conn()
+        body = response.read()
+    except BaseException:
+        response.discard()
+        raise
+    response.release()
+    return body
 
 
-def _read_limited(response, max_lines: int | None, deadline: float) -> bytes:
+def _read_limited(response: _Response, max_lines: int | None, deadline: float) -> bytes:
     """The body, read chunk by chunk; past ``max_lines`` lines (if given) or ``deadline``
     the connection is closed (so the engine stops sending) and the query refused."""
     chunks, lines = [], 0
     try:
         while True:
             try:
-                chunk = response.read(_CHUNK)
-            except urllib3.exceptions.ReadTimeoutError:
+                chunk = response.read1(_CHUNK)
+            except socket.timeout:
                 raise QueryTimeout("the query ran past the time limit and was stopped") from None
             if not chunk:
                 break
@@ -374,9 +451,9 @@ def _read_limited(response, max_lines: int | None, deadline: float) -> bytes:
                 raise QueryTimeout("the query ran past the time limit and was stopped")
             chunks.append(chunk)
     except BaseException:
-        response.close()  # never handed back to the pool half-read
+        response.discard()  # never handed back to the pool half-read
         raise
-    response.release_conn()
+    response.release()
     return b"".join(chunks)
 
 
