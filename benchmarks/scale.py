@@ -14,6 +14,14 @@ Run from the repository root (by hand, not by CI)::
    same request is sent by ``--clients`` threads to one process, then to two processes
    behind haproxy (deploy/haproxy.cfg): requests/s, median and p99 latency.
 
+3. At scale: ``benchmarks/scale_data.py`` writes ``--environments`` environments and
+   ``--maps`` map individuals (default 100,000 and 1,000,000) as N-Quads, ``oxigraph load``
+   bulk-loads them, and the demo environment and robot are imported beside them (with
+   their files). Then, through the service's own code on that server: the suitable-map
+   lookup (median of 200), a cached map request over HTTP (median of 200, one process),
+   and the first request for each of 5 new robot shapes (client time on loopback, an
+   upper bound of the server time), after one for a sixth shape has warmed the process.
+
 The embedded comparison (the service on its own store against ``oxigraph serve`` on a
 copy) is ``benchmarks/sparql.py``.
 """
@@ -157,19 +165,108 @@ def cached_maps(data: Path, runs: int, seconds: float, clients: int) -> None:
         process.wait(10)
 
 
+def at_scale(data: Path, environments: int, maps: int) -> None:
+    from benchmarks.scale_data import write
+    from kb.service.requests import map_service
+    from kb.service.robots import register_robot
+    from kb.transfer import export_knowledge, import_knowledge
+    from tests.robots_for_tests import mobile_robot_urdf
+
+    location = data / f"scale-store-{environments}-{maps}"
+    if not location.exists():
+        quads = data / f"scale-{environments}-{maps}.nq"
+        started = time.monotonic()
+        lines = write(quads, environments, maps, Settings.load(environ={}).base_iri)
+        print(f"generated {lines} quads in {time.monotonic() - started:.0f} s", flush=True)
+        started = time.monotonic()
+        subprocess.run([str(OXIGRAPH), "load", "--location", str(location), "--file", str(quads)],
+                       check=True, capture_output=True)
+        print(f"oxigraph load: {time.monotonic() - started:.0f} s", flush=True)
+        quads.unlink()
+    demo = data / "scale-demo"
+    if not (demo / "export").exists():
+        knowledge_base = KnowledgeBase(Settings.load({"data": str(demo / "data")}, environ={}))
+        seed_demo(knowledge_base)
+        export_knowledge(knowledge_base, demo / "export")
+        knowledge_base.close()
+    process, host = engine(location, data / "engine-scale.log")
+    shared = data / "scale-shared"
+    env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
+           "ROBOEARTH_QUERY_WORKERS": "0"}
+    try:
+        knowledge_base = KnowledgeBase(Settings.load(
+            {"data": str(shared), "store": env["ROBOEARTH_STORE"], "store_update": env["ROBOEARTH_STORE_UPDATE"]},
+            environ={}))
+        import_knowledge(knowledge_base, demo / "export")
+        # One more shape warms the service process (numba loads its kernels on first use).
+        shapes = [(f"shape-{n}", 0.2 + 0.1 * n, 1.0 + 0.15 * n) for n in range(6)]
+        for uid, laser, top in shapes:
+            register_robot(knowledge_base, uid, mobile_robot_urdf(uid, laser, top), f"{uid}.urdf")
+        service = map_service(knowledge_base)
+        octomap = knowledge_base.run("environment-maps", environment=_iri(knowledge_base.iri(
+            "environments", DEMO_ENVIRONMENT)))
+        octomap_iri = next(str(row["map"]) for row in octomap if str(row["kind"]) == "octomap")
+        timings = []
+        for _ in range(200):
+            started = time.perf_counter()
+            service.find_suitable(octomap_iri, "localization", 6, 6)
+            timings.append(time.perf_counter() - started)
+        print(f"suitable-map lookup, {environments} environments and {maps} maps: median "
+              f"{1000 * statistics.median(timings):.2f} ms (goal < 5 ms)", flush=True)
+        knowledge_base.close()
+        with running_server(shared, data / "scale-service.log", environment=env, gunicorn=True) as ours:
+            target = ours.url.removeprefix("http://")
+            first = [_timed_request(target, uid) for uid, _, _ in shapes][1:]
+            map_load(target, 1, 0.2)
+            cached = [_timed_request(target, DEMO_ROBOT) for _ in range(200)]
+        print(f"first request for a new robot shape: median {1000 * statistics.median(first):.1f} ms, "
+              f"max {1000 * max(first):.1f} ms over {len(first)} shapes (goal < 250 ms)")
+        print(f"cached map request: median {1000 * statistics.median(cached):.2f} ms (goal < 10 ms)")
+    finally:
+        process.terminate()
+        process.wait(10)
+
+
+def _timed_request(host_port: str, robot: str) -> float:
+    host, port = host_port.rsplit(":", 1)
+    connection = http.client.HTTPConnection(host, int(port), timeout=60)
+    body = json.dumps({"environment": DEMO_ENVIRONMENT, "robot": robot})
+    started = time.perf_counter()
+    connection.request("POST", "/api/map-requests", body, {"Content-Type": "application/json"})
+    response = connection.getresponse()
+    response.read()
+    elapsed = time.perf_counter() - started
+    connection.close()
+    if response.status != 200:
+        raise RuntimeError(f"map request for {robot} answered {response.status}")
+    return elapsed
+
+
+def _iri(text: str):
+    from rdflib import URIRef
+
+    return URIRef(text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--environments", type=int, default=100_000)
+    parser.add_argument("--maps", type=int, default=1_000_000)
+    parser.add_argument("--only", choices=["sparql", "maps", "scale"], help="Run one part only.")
     parser.add_argument("--data", type=Path, help="Folder kept between runs (default: a new temporary one).")
     arguments = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="roboearth-scale-") as scratch:
         data = arguments.data or Path(scratch)
         data.mkdir(parents=True, exist_ok=True)
-        copy = prepare(data)
-        sparql_remote(data, copy, arguments.runs, arguments.seconds, arguments.clients)
-        cached_maps(data, arguments.runs, arguments.seconds, arguments.clients)
+        if arguments.only in (None, "sparql"):
+            sparql_remote(data, prepare(data), arguments.runs, arguments.seconds, arguments.clients)
+        if arguments.only in (None, "maps"):
+            cached_maps(data, arguments.runs, arguments.seconds, arguments.clients)
+        if arguments.only in (None, "scale"):
+            at_scale(data, arguments.environments, arguments.maps)
 
 
 if __name__ == "__main__":

@@ -190,3 +190,16 @@ def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_node
     assert [str(row["label"]) for row in rows] == ["box"]
     store.replace_graphs({G: [], G + "2": [(S, RDFS.label, Literal("new"))]})
     assert store.graph_names() == [G + "2"]
+
+
+def test_substitution_for_a_server_binds_terms_not_text():
+    from kb.sparql.checks import substituted
+
+    text = ('SELECT ?g (COUNT(?s) AS ?n) WHERE { GRAPH ?g { ?s ?p "?g" } # ?g\n } GROUP BY ?g')
+    assert substituted(text, {"g": "<http://x/g>"}) == (
+        'SELECT (<http://x/g> AS ?g) (COUNT(?s) AS ?n) WHERE { GRAPH <http://x/g> { ?s ?p "?g" } # ?g\n } '
+        'GROUP BY (<http://x/g>)')
+    with pytest.raises(ValueError):
+        substituted("SELECT * WHERE { ?g ?p ?o }", {"g": "<http://x/g>"})
+    with pytest.raises(ValueError):
+        substituted("SELECT (1 AS ?g) WHERE { }", {"g": "<http://x/g>"})

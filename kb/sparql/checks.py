@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 
 
 _UPDATE_KEYWORDS = re.compile(
@@ -75,3 +76,51 @@ def where_group_start(text: str) -> int | None:
     masked = _NOT_SYNTAX.sub(lambda match: " " * len(match.group(0)), text)
     match = _WHERE_GROUP.search(masked)
     return None if match is None else match.end()
+
+
+_VARIABLE = re.compile(r"[?$]([A-Za-z_][A-Za-z0-9_]*)")
+_SELECT = re.compile(r"\bSELECT\b", re.IGNORECASE)
+_GROUP_BY = re.compile(r"\bGROUP\s+BY\b(.*?)(?=\b(HAVING|ORDER|LIMIT|OFFSET|VALUES)\b|$)",
+                       re.IGNORECASE | re.DOTALL)
+
+
+def substituted(text: str, terms: Mapping[str, str]) -> str:
+    """``text`` with each variable named in ``terms`` replaced by its term (SPARQL text),
+    the way Oxigraph's substitutions bind a variable before evaluation: in the ``SELECT``
+    projection a bare ``?name`` becomes ``(TERM AS ?name)``, so answers still bind it, and
+    in ``GROUP BY`` it becomes ``(TERM)`` (a constant group condition).
+
+    Raises
+    ------
+    ValueError
+        A bound variable is the target of an ``AS`` or the query projects ``*`` (the
+        callers, named queries, never do).
+    """
+    masked = _NOT_SYNTAX.sub(lambda match: " " * len(match.group(0)), text)
+    select = _SELECT.search(masked)
+    projection = (select.end(), where_group_start(masked) or len(masked)) if select else (0, 0)
+    if select and masked[projection[0]:projection[1]].strip().split()[:1] in (["*"], ["DISTINCT", "*"]):
+        raise ValueError("a query that projects * cannot be given bindings")
+    grouping = _GROUP_BY.search(masked)
+    group_by = grouping.span(1) if grouping else (0, 0)
+    pieces, last, depth = [], 0, 0
+    for position, character in enumerate(masked):
+        if character == "(":
+            depth += 1
+        elif character == ")":
+            depth -= 1
+        elif character in "?$":
+            match = _VARIABLE.match(masked, position)
+            if match is None or match.group(1) not in terms or (position and masked[position - 1].isalnum()):
+                continue
+            term = terms[match.group(1)]
+            if re.search(r"\bAS\s*$", masked[:position], re.IGNORECASE):
+                raise ValueError(f"the bound variable ?{match.group(1)} is the target of AS")
+            in_projection = projection[0] <= position < projection[1] and depth == 0
+            pieces.append(text[last:position])
+            in_group_by = group_by[0] <= position < group_by[1] and depth == 0
+            pieces.append(f"({term} AS ?{match.group(1)})" if in_projection
+                          else f"({term})" if in_group_by else term)
+            last = match.end()
+    pieces.append(text[last:])
+    return "".join(pieces)

@@ -69,7 +69,7 @@ from urllib.parse import urlencode, urlsplit
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.sparql.checks import answers_a_graph, calls_a_service, looks_like_update, states_its_dataset, where_group_start
+from kb.sparql.checks import answers_a_graph, calls_a_service, looks_like_update, states_its_dataset, substituted
 from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
 from kb.store.oxigraph import binding_text, check_is_one_query, convert_answer, ntriples_text, parse_rdf
@@ -187,18 +187,13 @@ class SparqlHttpStore:
               union_default_graph: bool = True,
               default_graphs: Sequence[str] | None = None,
               named_graphs: Sequence[str] | None = None) -> QueryResult:
-        """Run a query; ``bindings`` become one ``VALUES`` row at the start of its ``WHERE``
-        group, which binds them before anything else is matched, as Oxigraph's
-        substitutions do (a trailing ``VALUES`` would do for SELECT only: Virtuoso refuses
-        it elsewhere). Each value is written by Oxigraph's term writer, so it stays a term."""
+        """Run a query with ``bindings`` substituted for its variables, as Oxigraph's
+        substitutions do (:func:`kb.sparql.checks.substituted`: each value is written by
+        Oxigraph's term writer, so it stays a term). A ``VALUES`` row would mean the same,
+        but Oxigraph server joins it after an ``OPTIONAL``: 0.8 s instead of a few ms for
+        one environment among 10,000."""
         if bindings:
-            start = where_group_start(text)
-            if start is None:
-                raise ValueError("a query with bindings needs a WHERE { … } group")
-            names = list(bindings)
-            values = (" VALUES (" + " ".join(f"?{name}" for name in names) + ") { ("
-                      + " ".join(binding_text(bindings[name]) for name in names) + ") } ")
-            text = text[:start] + values + text[start:]
+            text = substituted(text, {name: binding_text(value) for name, value in bindings.items()})
         fields = self._dataset(union_default_graph, default_graphs, named_graphs)
         # Asked by form: Virtuoso answers a CONSTRUCT in JSON when JSON is acceptable at all.
         response = self._send(self.query_url, {"query": text, **fields},
