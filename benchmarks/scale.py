@@ -32,6 +32,7 @@ import argparse
 import http.client
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -189,8 +190,13 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
         seed_demo(knowledge_base)
         export_knowledge(knowledge_base, demo / "export")
         knowledge_base.close()
-    process, host = engine(location, data / "engine-scale.log")
-    shared = data / "scale-shared"
+    # Each run on a fresh copy of the loaded store and data folder: new shapes are new.
+    working, shared = data / "scale-store-working", data / "scale-shared"
+    for folder in (working, shared):
+        if folder.exists():
+            shutil.rmtree(folder)
+    subprocess.run(["cp", "-r", str(location), str(working)], check=True)
+    process, host = engine(working, data / "engine-scale.log")
     env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
            "ROBOEARTH_QUERY_WORKERS": "0"}
     try:
