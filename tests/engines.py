@@ -22,7 +22,7 @@ from pathlib import Path
 from tests.live_server import free_port
 
 #: Seconds the engines themselves give a query (the service's own limit may be shorter).
-ENGINE_TIME_LIMIT = 20
+ENGINE_TIME_LIMIT = 5
 
 
 @dataclass

@@ -203,3 +203,29 @@ def test_substitution_for_a_server_binds_terms_not_text():
         substituted("SELECT * WHERE { ?g ?p ?o }", {"g": "<http://x/g>"})
     with pytest.raises(ValueError):
         substituted("SELECT (1 AS ?g) WHERE { }", {"g": "<http://x/g>"})
+
+
+@pytest.mark.parametrize("kind", ["oxigraph-server", "virtuoso"])
+def test_a_runaway_query_on_a_server_ends_at_the_service_deadline(kind, engine_servers, tmp_path):
+    import time
+
+    from kb.errors import QueryTimeout
+
+    hundred = " ".join(str(n) for n in range(100))
+    # Data-free for Oxigraph (a VALUES cross product of 10^10 rows); on Virtuoso a join over
+    # its own schema graph (2,500 triples cubed), since there the service parses a public
+    # query on an empty store first, where a data-free runaway would run (the table in
+    # kb/store/sparql_http.py).
+    endless = ("SELECT (COUNT(*) AS ?c) WHERE { " + " ".join(f"VALUES ?{v} {{ {hundred} }}" for v in "vwxyz")
+               + " }" if kind == "oxigraph-server"
+               else "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?q ?r . ?c ?x ?y }")
+    settings = store_settings(kind, engine_servers, tmp_path / "data", query_time_limit=1.0)
+    knowledge_base = KnowledgeBase(settings)
+    try:
+        started = time.monotonic()
+        with pytest.raises(QueryTimeout):
+            knowledge_base.public_query(endless)
+        assert time.monotonic() - started < 3
+        assert knowledge_base.public_query("ASK { }") is True
+    finally:
+        knowledge_base.close()

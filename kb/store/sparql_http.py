@@ -44,11 +44,18 @@ result formats       standard TSV, JSON, N-Triples   JSON with ``typed-literal``
                                                      standard, so answers come as JSON
 size of one write    any                             the SPARQL compiler runs out of memory
                                                      (SP030) on a template of ~9,000
-                                                     triples: a KnowRob PR2 cannot be
-                                                     registered in one request
+                                                     triples, and split in templates of
+                                                     1,000 the request times out (SR171,
+                                                     145 s): a KnowRob PR2 cannot be
+                                                     registered
 update endpoint      ``/update`` only takes updates  ``/sparql`` runs updates sent as a
-                     (``/query`` refuses them)       query: the public endpoint must use a
-                                                     user without ``SPARQL_UPDATE``
+                     (``/query`` refuses them)       query, and the service writes there as
+                                                     the same user: a public query is first
+                                                     parsed by Oxigraph on an empty store,
+                                                     which evaluates an ASK or an aggregate
+                                                     (a data-free runaway such as a VALUES
+                                                     cross product then costs the service
+                                                     process, unbounded)
 ===================  ==============================  =====================================
 
 The engine is told by the ``Server`` header of its first answer.
@@ -224,13 +231,15 @@ class SparqlHttpStore:
         if calls_a_service(text):
             raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
                            code="service_refused")
-        # One parse by Oxigraph, which never evaluates it here: the text is one SPARQL
-        # query (not an update the keyword check missed: Virtuoso's endpoint would run it),
-        # and a syntax error reads the same as on the embedded store.
-        check_is_one_query(text, base_iri)
-        if _ENGINE_BUILTINS.search(text):
-            raise BadInput("the engine's own functions (bif:, sql:) are not allowed here",
-                           code="builtin_refused")
+        if self.engine == "virtuoso":
+            # Virtuoso's query endpoint runs an update sent as a query: the text must parse
+            # as one SPARQL query (Oxigraph's parser, on an empty store) and may not call
+            # Virtuoso's own functions. (Oxigraph server's query endpoint parses queries
+            # only, so there the engine's refusal is the check.)
+            check_is_one_query(text, base_iri)
+            if _ENGINE_BUILTINS.search(text):
+                raise BadInput("the engine's own functions (bif:, sql:) are not allowed here",
+                               code="builtin_refused")
         if named_graphs is not None and default_graphs is None:
             default_graphs = [_EMPTY_GRAPH]  # Protocol 2.1.4: named graphs only, empty default
         union = default_graphs is None and not states_its_dataset(text)
@@ -305,7 +314,7 @@ class SparqlHttpStore:
         try:
             response = self._pools[url].post(body, accept, self._timeout if timeout is None else timeout)
         except socket.timeout:
-            raise _EngineTimeout() from None
+            raise _EngineTimeout(f"the store at {url} did not answer in time") from None
         except (OSError, http.client.HTTPException) as error:
             raise RoboEarthError(f"the store at {url} cannot be reached: {error}",
                                  code="store_unavailable") from None
@@ -398,8 +407,11 @@ class _Connections:
             connection.close()
 
 
-class _EngineTimeout(Exception):
-    pass
+class _EngineTimeout(RoboEarthError):
+    """The engine did not answer within the request's timeout."""
+
+    status = 503
+    code = "store_timeout"
 
 
 class _TooManyLines(Exception):
