@@ -124,3 +124,21 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
             last = match.end()
     pieces.append(text[last:])
     return "".join(pieces)
+
+
+def refuse_what_a_public_query_may_not_do(text: str) -> None:
+    """The checks every store's public ``answer`` makes first: no update, no SERVICE.
+
+    Raises
+    ------
+    BadInput
+        ``update_refused`` or ``service_refused``.
+    """
+    from kb.errors import BadInput
+
+    if looks_like_update(text):
+        raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
+                       code="update_refused")
+    if calls_a_service(text):
+        raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
+                       code="service_refused")

@@ -17,7 +17,7 @@ import pyoxigraph as ox
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.sparql.checks import calls_a_service, looks_like_update, states_its_dataset
+from kb.sparql.checks import refuse_what_a_public_query_may_not_do, states_its_dataset
 from kb.sparql.results import BY_NAME, GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
 
@@ -191,12 +191,7 @@ class OxigraphStore:
         QueryTimeout
             The answer was not written within ``time_limit`` seconds.
         """
-        if looks_like_update(text):
-            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
-                           code="update_refused")
-        if calls_a_service(text):
-            raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
-                           code="service_refused")
+        refuse_what_a_public_query_may_not_do(text)
         if named_graphs is not None and default_graphs is None:
             # SPARQL 1.1 Protocol 2.1.4: a dataset given by the protocol is all there is;
             # with named graphs only, the default graph is empty.

@@ -76,7 +76,8 @@ from urllib.parse import urlencode, urlsplit
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.sparql.checks import answers_a_graph, calls_a_service, looks_like_update, states_its_dataset, substituted
+from kb.sparql.checks import (answers_a_graph, refuse_what_a_public_query_may_not_do, states_its_dataset,
+                              substituted)
 from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
 from kb.store.oxigraph import binding_text, check_is_one_query, convert_answer, ntriples_text, parse_rdf
@@ -225,12 +226,7 @@ class SparqlHttpStore:
         closed) at ``row_limit`` rows or at ``time_limit`` seconds, whichever comes first;
         the engine's own time limit stops its work.
         """
-        if looks_like_update(text):
-            raise BadInput("SPARQL Update is not allowed here: this endpoint is read-only",
-                           code="update_refused")
-        if calls_a_service(text):
-            raise BadInput("SERVICE is not allowed here: the endpoint answers from its own store only",
-                           code="service_refused")
+        refuse_what_a_public_query_may_not_do(text)
         if self.engine == "virtuoso":
             # Virtuoso's query endpoint runs an update sent as a query: the text must parse
             # as one SPARQL query (Oxigraph's parser, on an empty store) and may not call
