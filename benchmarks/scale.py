@@ -62,7 +62,7 @@ def engine(location: Path, log: Path) -> tuple[subprocess.Popen, str]:
     return process, f"127.0.0.1:{port}"
 
 
-def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: int) -> None:
+def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: int, workers: int) -> None:
     location = data / "remote-store"
     if not location.exists():
         subprocess.run(["cp", "-r", str(copy), str(location)], check=True)
@@ -71,7 +71,7 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
         env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
                "ROBOEARTH_QUERY_WORKERS": "0"}
         with running_server(data / "remote-data", data / "gunicorn-remote.log", environment=env,
-                            gunicorn=True) as ours:
+                            gunicorn=True, workers=workers) as ours:
             ours_host = ours.url.removeprefix("http://")
             load(ours_host, "/sparql", clients, 1.0)
             load(host, "/query", clients, 1.0)
@@ -89,8 +89,8 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
     for name, values in figures.items():
         print(f"{name:8s} {rates[name]:.0f} requests/s, median latency "
               f"{statistics.median(ms for _, ms in values):.2f} ms (median of {runs} runs)")
-    print(f"ratio: {rates['service'] / rates['engine']:.2f} of the engine's throughput, remote store "
-          f"(goal >= 0.6)")
+    print(f"ratio: {rates['service'] / rates['engine']:.2f} of the engine's throughput, remote store, "
+          f"{workers} service process(es) (goal >= 0.6)")
 
 
 def map_load(host_port: str, clients: int, seconds: float) -> tuple[float, float, float]:
@@ -268,7 +268,8 @@ def main() -> None:
         data = arguments.data or Path(scratch)
         data.mkdir(parents=True, exist_ok=True)
         if arguments.only in (None, "sparql"):
-            sparql_remote(data, prepare(data), arguments.runs, arguments.seconds, arguments.clients)
+            for workers in (1, 2):
+                sparql_remote(data, prepare(data), arguments.runs, arguments.seconds, arguments.clients, workers)
         if arguments.only in (None, "maps"):
             cached_maps(data, arguments.runs, arguments.seconds, arguments.clients)
         if arguments.only in (None, "scale"):

@@ -97,8 +97,10 @@ class KnowledgeBase:
     def generation(self) -> int:
         """A number that grows with every write to the store.
 
-        Caches of derived answers key on it, so any write makes them stale at once.
-        (pyoxigraph's on-disk store admits one process, so every write passes here.)
+        Caches of derived answers key on it, so any write makes them stale at once. On
+        the embedded store every write passes through this process; on a server it is the
+        shared generation every write replaces in its own update request, whichever
+        process made it (:mod:`kb.store.sparql_http`).
         """
         return self.store.generation
 

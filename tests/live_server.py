@@ -41,13 +41,14 @@ def free_port() -> int:
 
 @contextmanager
 def running_server(data_dir: Path, log_path: Path, *, environment: Mapping[str, str] | None = None,
-                   gunicorn: bool = False, threads: int = 8) -> Iterator[LiveServer]:
+                   gunicorn: bool = False, threads: int = 8,
+                   workers: int = 1) -> Iterator[LiveServer]:
     """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers."""
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "ROBOEARTH_DATA": str(data_dir),
            **(environment or {})}
     if gunicorn:
-        command = [sys.executable, "-m", "gunicorn", "--workers", "1", "--threads", str(threads),
+        command = [sys.executable, "-m", "gunicorn", "--workers", str(workers), "--threads", str(threads),
                    "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
                    "--graceful-timeout", "5", "server:create_app()"]
     else:

@@ -2,7 +2,8 @@
 
 All access to the triple store goes through :class:`GraphStore`, a narrow interface
 (add to a graph, replace graphs, drop a graph, query, update, answer a public query), one
-module per backend beside this one. Terms crossing the interface are rdflib's
+module per backend beside this one: :mod:`kb.store.oxigraph` (embedded) and
+:mod:`kb.store.sparql_http` (a SPARQL 1.1 server, where the engines' differences are listed). Terms crossing the interface are rdflib's
 (:class:`~rdflib.URIRef`, :class:`~rdflib.BNode`, :class:`~rdflib.Literal`): plain values
 that every part of ``kb/`` already knows, whatever store is behind.
 """
@@ -76,7 +77,8 @@ class GraphStore(Protocol):
 
     @property
     def generation(self) -> int:
-        """A count of the writes made through this object (caches key on it)."""
+        """A number that changes with every write (caches key on it): through this object
+        for the embedded store, through any process for a store on a server."""
 
     def close(self) -> None:
         """Release the store; it must not be used afterwards."""
