@@ -256,7 +256,7 @@ class SparqlHttpStore:
         kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
         name = formats.get(kind)
         if name is None:
-            response.close()
+            response.discard()
             raise not_acceptable_for(kind)
         # The first TSV line is the header; N-Triples has none.
         # JSON is counted once decoded (its lines are not rows).
