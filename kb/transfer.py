@@ -1,7 +1,8 @@
 """Moving a knowledge base between stores: ``roboearth export DIR`` and ``roboearth import DIR``.
 
 An export folder holds ``knowledge.nq`` (every quad of every named graph, N-Quads), the
-files under ``files/`` named by their sha256 as in the folder blob store, and
+files under ``files/`` named by their sha256 as in the folder blob store (whatever blob
+store, folder or S3, they come from or go to), and
 ``manifest.json`` (the counts and each file's sha256), so an import can check that it has
 everything before it writes anything. The service's own state (the shared generation of a
 remote store) is not knowledge and is not exported.
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import pyoxigraph as ox
 
-from kb.blobs import BlobStore
+from kb.blobs import FolderBlobStore
 from kb.errors import BadInput, CorruptData
 from kb.knowledge import KnowledgeBase
 from kb.store.oxigraph import ntriples_text, triples_from_ox
@@ -51,7 +52,7 @@ def export_knowledge(knowledge_base: KnowledgeBase, folder: str | Path) -> dict:
                 output.write(f"{line[:-1].rstrip()} <{graph}> .\n")
                 quads += 1
     files = folder / "files"
-    exported = BlobStore(files)
+    exported = FolderBlobStore(files)
     digests = sorted(knowledge_base.blobs.digests())
     for digest in digests:
         exported.put(knowledge_base.blobs.get(digest))  # get checks the hash
@@ -76,7 +77,7 @@ def import_knowledge(knowledge_base: KnowledgeBase, folder: str | Path) -> dict:
         manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
     except (OSError, ValueError) as error:
         raise BadInput(f"{folder} is not an export folder: {error}", code="not_an_export") from None
-    exported = BlobStore(folder / "files")
+    exported = FolderBlobStore(folder / "files")
     contents = []
     for digest in manifest["files"]:
         try:

@@ -1,14 +1,13 @@
 """SPARQL servers started on loopback for the tests: Oxigraph server and Virtuoso.
 
-Each is started once per test session (see the ``engine`` fixture in conftest.py) in a
-temporary folder and stopped at the end. Where an engine is not installed the tests that
-need it skip with the reason, except under ``ROBOEARTH_REQUIRE_SHARED=1`` (CI: `.ci/run`
-installs both), where they fail.
+Each is started once per test session (the ``engine_servers`` fixture in conftest.py) in
+a temporary folder and stopped at the end. Where an engine is not installed the tests
+that need it skip with the reason, except under ``ROBOEARTH_REQUIRE_SHARED=1`` (CI:
+`.ci/run` installs both), where they fail (conftest's ``required``).
 """
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import sys
@@ -151,7 +150,3 @@ def clear(store) -> None:
 
     for graph in store.graph_names() + [SERVICE_GRAPH]:
         store.drop_graph(graph)
-
-
-def required() -> bool:
-    return os.environ.get("ROBOEARTH_REQUIRE_SHARED") == "1" or os.environ.get("CI") == "true"

@@ -24,7 +24,7 @@ from kb.service.demo import demo_octomap_bytes
 from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 from tests import engines
-from tests.conftest import REPOSITORY, shared_file
+from tests.conftest import REPOSITORY, required, shared_file
 from tests.live_server import descendants, free_port, running_server
 from tests.robots_for_tests import mobile_robot_urdf
 from tests.service_client import multipart
@@ -73,9 +73,7 @@ def remote(engine_servers, tmp_path):
 def proxy(tmp_path):
     """haproxy with the repository's config, in front of two backends named by the test."""
     if shutil.which("haproxy") is None:
-        if engines.required():
-            pytest.fail("haproxy is not installed (required under ROBOEARTH_REQUIRE_SHARED=1 / CI)")
-        pytest.skip("haproxy is not installed (apt-get install haproxy)")
+        required("haproxy is not installed (apt-get install haproxy)")
     started = []
 
     def start(backend_one: str, backend_two: str) -> str:
