@@ -1,4 +1,5 @@
-"""roboearth export / import: embedded -> Oxigraph server -> embedded keeps every quad and file."""
+"""roboearth export / import: embedded -> Oxigraph server + SeaweedFS -> embedded keeps every
+quad and every file."""
 
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ def normalised_quads(folder) -> list[str]:
     return sorted(re.sub(r"_:[A-Za-z0-9_-]+", rename, line) for line in sorted(lines))
 
 
-def test_a_round_trip_through_an_oxigraph_server_keeps_every_quad_and_file(tmp_path, engine_servers):
+def test_a_round_trip_through_an_oxigraph_server_and_s3_keeps_every_quad_and_file(tmp_path, engine_servers,
+                                                                                  s3_location):
     engine = engine_servers("oxigraph-server")
     source = KnowledgeBase(Settings.load({"data": str(tmp_path / "source")}, environ={}))
     seed_demo(source)
@@ -39,7 +41,8 @@ def test_a_round_trip_through_an_oxigraph_server_keeps_every_quad_and_file(tmp_p
     manifest = json.loads((first / "manifest.json").read_text())
     assert manifest["quads"] > 100 and len(manifest["files"]) >= 1
 
-    remote = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url}
+    remote = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
+              "ROBOEARTH_BLOBS": s3_location}
     from kb.store.sparql_http import SparqlHttpStore
 
     store = SparqlHttpStore(engine.query_url, engine.update_url)
@@ -47,6 +50,7 @@ def test_a_round_trip_through_an_oxigraph_server_keeps_every_quad_and_file(tmp_p
     store.close()
     printed = cli("import", str(first), "--data", str(tmp_path / "remote"), env=remote)
     assert f"{manifest['quads']} quads" in printed
+    assert not (tmp_path / "remote" / "blobs").exists()  # the files went to the bucket
     second = tmp_path / "second"
     cli("export", str(second), "--data", str(tmp_path / "remote"), env=remote)
 
