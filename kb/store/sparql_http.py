@@ -106,7 +106,8 @@ class SparqlHttpStore:
     timeout:
         Seconds any one request may take (public queries use their own time limit).
     connections:
-        Most connections kept open per endpoint host (more threads wait for one).
+        Most idle connections kept open per endpoint (a thread that finds none idle opens
+        one; connections past this number are closed once their answer is read).
     """
 
     def __init__(self, query_url: str, update_url: str | None = None, *, timeout: float = 60.0,
@@ -298,9 +299,7 @@ class SparqlHttpStore:
             fields["default-graph-uri"] = [str(g) for g in default_graphs]
         elif union and self.engine == "oxigraph":
             fields["union-default-graph"] = ""
-        elif not union and self.engine == "virtuoso" and named_graphs is None:
-            # Virtuoso has no separate default graph: the union is all there is.
-            pass
+        # (Virtuoso has no separate default graph: without a dataset it reads the union.)
         if named_graphs is not None:
             fields["named-graph-uri"] = [str(g) for g in named_graphs]
         return fields
