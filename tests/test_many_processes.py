@@ -15,6 +15,7 @@ import signal
 import subprocess
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
 
@@ -177,6 +178,14 @@ def test_two_processes_share_the_store_the_tokens_and_fresh_answers(remote, prox
                 pass  # the connection died with the process
         status, answer = map_request(front, "mid")
         assert status == 200, answer
+
+        # The tokens' hashes are in the data folder, not in the store: no public query finds one.
+        digest = hashlib.sha256(token.encode()).hexdigest()
+        assert digest in (data / "tokens.json").read_text()
+        query = f'ASK {{ GRAPH ?g {{ ?s ?p ?o FILTER(CONTAINS(STR(?o), "{digest[:16]}")) }} }}'
+        status, found = call(front + "/sparql?query=" + urllib.parse.quote(query),
+                             headers={"Accept": "application/sparql-results+json"})
+        assert status == 200 and json.loads(found)["boolean"] is False
         for kind in ("localization", "navigation"):
             entry = by_kind(answer)[kind]
             status, pgm = call(front + entry["links"]["pgm"])
