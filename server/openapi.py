@@ -94,6 +94,26 @@ def openapi_document() -> dict:
                 "parameters": [_path_uid()],
                 "requestBody": _multipart({"octomap": _FILE}, ["octomap"]),
                 "responses": {"201": {"description": "Added", "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
+            "/api/environments/{uid}/scans": {"post": {
+                "summary": "Insert scans into the current OctoMap (or a new one) as octomap's "
+                           "insertPointCloud does; the result is a new revision",
+                "description": "scan: one or more files (octomap ScanGraph .graph, scan log, PLY or "
+                               "PCD, optionally bzip2). poses: a JSON array with one entry per scan "
+                               "file, in order: null, or {origin: [x, y, z], orientation: [w, x, y, z]} "
+                               "or {origin, rpy: [roll, pitch, yaw]} for a point cloud. resolution "
+                               "(metres) is needed when the environment has no OctoMap yet. The sensor "
+                               "model defaults to octomap's (0.7, 0.4, 0.1192, 0.971).",
+                "security": _BEARER,
+                "parameters": [_path_uid()],
+                "requestBody": _multipart({"scan": {"type": "array", "items": _FILE},
+                                           "poses": {"type": "string"},
+                                           "resolution": {"type": "number"},
+                                           "max_range": {"type": "number"},
+                                           "prob_hit": {"type": "number"}, "prob_miss": {"type": "number"},
+                                           "clamp_min": {"type": "number"}, "clamp_max": {"type": "number"}},
+                                          ["scan"]),
+                "responses": {"201": {"description": "The environment with its new revision",
+                                      "content": _JSON_OBJECT}, **_WRITE_ERRORS}}},
             "/api/environments/{uid}/semantic-maps": {"post": {
                 "summary": "Attach a KnowRob semantic environment map (OWL)", "security": _BEARER,
                 "parameters": [_path_uid()],
@@ -107,10 +127,17 @@ def openapi_document() -> dict:
             "/api/robots": {
                 "get": {"summary": "List robots",
                         "responses": {"200": {"description": "Robots", "content": _JSON_ARRAY}}},
-                "post": {"summary": "Register a robot from its URDF or SRDL (RDF/XML or Turtle)",
+                "post": {"summary": "Register a robot from its URDF, xacro, SRDL (RDF/XML or Turtle) "
+                                    "or a ZIP of its description package(s) with their meshes",
+                         "description": "A ZIP names its top file in `file`; `arg` (repeatable) gives "
+                                        "xacro arguments as name:=value; `environment` lets laser "
+                                        "candidates in one voxel layer of that environment stand for each other.",
                          "security": _BEARER,
                          "requestBody": _multipart({"uid": _UID, "description": _FILE,
-                                                    "laser": {"type": "string"}}, ["uid", "description"]),
+                                                    "laser": {"type": "string"}, "file": {"type": "string"},
+                                                    "arg": {"type": "array", "items": {"type": "string"}},
+                                                    "environment": {"type": "string"}},
+                                                   ["uid", "description"]),
                          "responses": {"201": {"description": "Created", "content": _JSON_OBJECT},
                                        **_WRITE_ERRORS}},
             },
@@ -137,6 +164,25 @@ def openapi_document() -> dict:
                 "summary": "One map's metadata (JSON, or its graph as Turtle)",
                 "parameters": [_path_uid("map_id")],
                 "responses": {"200": {"description": "The map", "content": _RESOURCE},
+                              "400": _ERROR, "404": _ERROR}}},
+            "/api/maps/{map_id}/voxels": {"get": {
+                "summary": "The boxes a 3D view draws of a map's OctoMap (an OctoMap revision, or the "
+                           "one a 2D map was cut from), binary and gzipped",
+                "description": "Little-endian: b'RVX1', uint32 occupied boxes, uint32 free boxes, uint32 "
+                               "depth of the cut, uint32 flags (1 = colours follow), float32 resolution, "
+                               "float32[3] lower and float32[3] upper corner of all leaves; then per box "
+                               "float32 centre x, y, z and edge (metres), occupied boxes first; then "
+                               "uint8 r, g, b per occupied box for colour maps, padded to 4 bytes. The "
+                               "cut is the deepest whose occupied boxes fit max_boxes (default 30000); "
+                               "deeper leaves are drawn as their ancestor, occupied if any leaf below is.",
+                "parameters": [_path_uid("map_id"),
+                               {"name": "max_boxes", "in": "query", "required": False,
+                                "schema": {"type": "integer", "minimum": 1, "maximum": 4000000}},
+                               {"name": "free", "in": "query", "required": False,
+                                "schema": {"type": "string", "enum": ["0", "1"]}}],
+                "responses": {"200": {"description": "The boxes",
+                                      "content": {"application/octet-stream": {"schema": _FILE}}},
+                              "304": {"description": "Not modified (If-None-Match)"},
                               "400": _ERROR, "404": _ERROR}}},
             "/api/maps/{map_id}.{role}": {"get": {
                 "summary": "A map's file: pgm, yaml, png, zip (YAML + image), bt or ot",
