@@ -110,6 +110,21 @@ class QueryTooLarge(RoboEarthError):
     code = "query_memory_limit"
 
 
+class ServiceBusy(RoboEarthError):
+    """Every process the work needs is busy; the caller may try again later (503).
+
+    ``retry_after`` is the number of seconds a client should wait (the ``Retry-After`` header).
+    """
+
+    status = 503
+    code = "busy"
+
+    def __init__(self, message: str, *, code: str | None = None, details: object = None,
+                 retry_after: float = 1.0) -> None:
+        super().__init__(message, code=code, details=details)
+        self.retry_after = retry_after
+
+
 class StorageUnavailable(RoboEarthError):
     """The blob store cannot be reached or refuses the service (503): the bucket is
     missing, the credentials are refused, the server does not answer."""
@@ -123,3 +138,10 @@ class CorruptData(RoboEarthError):
 
     status = 500
     code = "corrupt_data"
+
+
+class StoreUnavailable(RoboEarthError):
+    """The store failed or cannot be opened: the service's fault, not the caller's (503)."""
+
+    status = 503
+    code = "store_unavailable"

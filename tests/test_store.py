@@ -9,7 +9,7 @@ from rdflib.namespace import RDFS, XSD
 from kb.errors import BadInput
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
-from kb.sparql.checks import looks_like_update
+from kb.sparql.checks import is_update
 from kb.store import OxigraphStore, Rows
 from tests import engines
 from tests.conftest import store_settings
@@ -133,21 +133,54 @@ def public(request, tmp_path, engine_servers):
 ])
 def test_the_read_only_entry_point_refuses_updates(public, text):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
-    assert looks_like_update(text)
+    assert is_update(text)
     with pytest.raises(BadInput) as caught:
         public.public_query(text)
     assert caught.value.code == "update_refused"
     assert labels(public.store) == ["kept"]
 
 
-def test_an_update_hidden_from_the_keyword_check_still_cannot_write(public):
+def test_an_update_no_parser_reads_as_one_still_cannot_write(public):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("kept"))])
     text = "SELECT * WHERE { ?s ?p ?o } ; DROP ALL"
-    assert not looks_like_update(text)
+    assert not is_update(text)
     with pytest.raises(BadInput) as caught:
         public.public_query(text)
     assert caught.value.code == "sparql_syntax"
     assert labels(public.store) == ["kept"]
+
+
+@pytest.mark.parametrize("text", [
+    "SELECT * WHERE { SERVICE <http://127.0.0.1:9/> { ?s ?p ?o } }",
+    "SELECT * WHERE { OPTIONAL { \\u0053ERVICE <http://127.0.0.1:9/> { ?s ?p ?o } } }",
+    "PREFIX ep: <http://127.0.0.1:9/>\nASK { FILTER EXISTS { SeRvIcE SILENT ep:x { ?s ?p ?o } } }",
+])
+def test_every_store_refuses_service_on_the_parse_tree(public, text):
+    with pytest.raises(BadInput) as caught:
+        public.public_query(text)
+    assert caught.value.code == "service_refused"
+
+
+def test_every_store_reads_a_query_s_own_dataset(public):
+    public.store.replace_graph(G, [(S, RDFS.label, Literal("in g"))])
+    public.store.replace_graph(G + "2", [(S, RDFS.label, Literal("in g2"))])
+    rows = public.public_query(f"SELECT ?o FROM <{G}2> WHERE {{ ?s <{RDFS.label}> ?o }}")
+    assert [str(row["o"]) for row in rows] == ["in g2"]
+    triples = public.public_query(f"CONSTRUCT {{ ?s ?p ?o }} WHERE {{ GRAPH <{G}> {{ ?s ?p ?o }} }}")
+    assert [str(o) for _, _, o in triples] == ["in g"]
+
+
+@pytest.mark.parametrize("text", [
+    'SELECT * WHERE { ?s ?p ?o FILTER(<bif:contains>(?o, "x")) }',
+    'SELECT * WHERE { ?s ?p ?o FILTER(<b\\u0069f:contains>(?o, "x")) }',
+    'PREFIX f: <SQL:>\nSELECT * WHERE { ?s ?p ?o FILTER(f:x(?o)) }',
+])
+def test_virtuoso_s_own_functions_are_refused_on_the_parse_tree(public, text):
+    if public.store.__class__.__name__ != "SparqlHttpStore" or public.store.engine != "virtuoso":
+        pytest.skip("Virtuoso's bif: and sql: functions exist on Virtuoso only")
+    with pytest.raises(BadInput) as caught:
+        public.public_query(text)
+    assert caught.value.code == "builtin_refused"
 
 
 def test_the_read_only_entry_point_enforces_the_row_limit(public):
@@ -193,7 +226,7 @@ def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_node
 
 
 def test_substitution_for_a_server_binds_terms_not_text():
-    from kb.sparql.checks import substituted
+    from kb.sparql.named import substituted
 
     text = ('SELECT ?g (COUNT(?s) AS ?n) WHERE { GRAPH ?g { ?s ?p "?g" } # ?g\n } GROUP BY ?g')
     assert substituted(text, {"g": "<http://x/g>"}) == (
@@ -203,6 +236,66 @@ def test_substitution_for_a_server_binds_terms_not_text():
         substituted("SELECT * WHERE { ?g ?p ?o }", {"g": "<http://x/g>"})
     with pytest.raises(ValueError):
         substituted("SELECT (1 AS ?g) WHERE { }", {"g": "<http://x/g>"})
+
+
+#: Values for the parameters the service's own requests leave unbound in this test.
+_FALLBACK_VALUES = {"kind": [Literal("navigation"), Literal("localization")], "maxHeight": [Literal(2.0)],
+                    "minLayer": [Literal(0)], "maxLayer": [Literal(40)], "threshold": [Literal(0.5)],
+                    "roomNumber": [Literal("3001")]}
+
+
+def test_substitution_by_text_answers_as_oxigraph_substitutions_for_every_named_query(knowledge_base):
+    """Every file in queries/, with its parameters bound to values the service really
+    binds (recorded while it serves the demo's map request), answers the same through
+    :func:`kb.sparql.named.substituted` (the remote store's binding) as through
+    Oxigraph's own substitutions."""
+    from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
+    from kb.service.requests import MapRequest, map_service
+    from kb.sparql.named import substituted
+    from kb.store.oxigraph import binding_text
+
+    store = knowledge_base.store
+    seen: dict[str, list] = {}
+    original = store.query
+
+    def recording(text, bindings=None, **options):
+        for name, value in (bindings or {}).items():
+            if value not in seen.setdefault(name, []):
+                seen[name].append(value)
+        return original(text, bindings, **options)
+
+    store.query = recording
+    seed_demo(knowledge_base)
+    map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+    store.query = original
+    for query in knowledge_base.queries.values():  # the lists: their answers are values too
+        if not query.parameters and "SELECT" in query.text:
+            for row in store.query(query.text):
+                for name, value in row.items():
+                    if value not in seen.setdefault(name, []):
+                        seen[name].append(value)
+    seen.setdefault("resource", seen.get("environment", []) + seen.get("map", []))
+
+    def answers(result):
+        if isinstance(result, Rows):
+            return sorted(sorted((name, str(term)) for name, term in row.items()) for row in result)
+        return sorted(map(str, result))
+
+    compared = answered = 0
+    for query in knowledge_base.queries.values():
+        values = {name: (seen.get(name) or _FALLBACK_VALUES.get(name) or [])[:3] for name in query.parameters}
+        assert all(values.values()), f"{query.name}: no value to bind for {values}"
+        # Each value of each parameter once, the others at their first value.
+        cases = [{name: options[0] for name, options in values.items()}]
+        cases += [{**cases[0], name: value} for name, options in values.items() for value in options[1:]]
+        for bindings in cases:
+            expected = answers(store.query(query.text, bindings))
+            text = substituted(query.text, {name: binding_text(value) for name, value in bindings.items()})
+            assert answers(store.query(text)) == expected, (query.name, bindings, text)
+            compared += 1
+            answered += bool(expected)
+    assert compared >= len(knowledge_base.queries)
+    assert answered >= len(knowledge_base.queries) // 2, "too few named queries answer anything here"
 
 
 @pytest.mark.parametrize("kind", ["oxigraph-server", "virtuoso"])

@@ -65,7 +65,6 @@ from __future__ import annotations
 
 import http.client
 import json
-import re
 import secrets
 import socket
 import threading
@@ -75,12 +74,12 @@ from urllib.parse import urlencode, urlsplit
 
 from rdflib import BNode, Literal, URIRef
 
-from kb.errors import BadInput, QueryTimeout, RoboEarthError
-from kb.sparql.checks import (answers_a_graph, refuse_what_a_public_query_may_not_do, states_its_dataset,
-                              substituted)
+from kb.errors import BadInput, QueryTimeout, RoboEarthError, StoreUnavailable
+from kb.sparql.checks import check_public_query, is_update, names_an_iri_in, refuse_update
+from kb.sparql.named import substituted
 from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
-from kb.store.oxigraph import binding_text, check_is_one_query, convert_answer, ntriples_text, parse_rdf
+from kb.store.oxigraph import binding_text, convert_answer, ntriples_text, parse_rdf, query_kind
 
 #: The graph of the service's own state: the shared generation. Not knowledge: it is left
 #: out of :meth:`SparqlHttpStore.graph_names` and of exports.
@@ -91,7 +90,12 @@ _EMPTY_GRAPH = "urn:roboearth:empty"
 #: Graphs an engine keeps for itself, hidden from the graph list.
 _ENGINE_GRAPHS = {"virtuoso": {"http://www.openlinksw.com/schemas/virtrdf#"}}
 #: Virtuoso's built-in functions, callable from SPARQL by IRI: not for public queries.
-_ENGINE_BUILTINS = re.compile(r"<\s*(bif|sql):|\b(bif|sql):[A-Za-z_]", re.IGNORECASE)
+_ENGINE_FUNCTIONS = ("bif:", "sql:")
+#: What answers are asked in, by kind; Oxigraph server picks by the query's form from one
+#: Accept header (its parser decides, not ours). Virtuoso answers a CONSTRUCT in JSON when
+#: JSON is acceptable at all, so there the form is read first (Oxigraph's parser).
+_ACCEPT_ROWS = {GRAPH: "application/n-triples", SOLUTIONS: "application/sparql-results+json"}
+_ACCEPT_LINES = {GRAPH: "application/n-triples", SOLUTIONS: "text/tab-separated-values"}
 _XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
 _CHUNK = 64 * 1024
 
@@ -204,9 +208,7 @@ class SparqlHttpStore:
         if bindings:
             text = substituted(text, {name: binding_text(value) for name, value in bindings.items()})
         fields = self._dataset(union_default_graph, default_graphs, named_graphs)
-        # Asked by form: Virtuoso answers a CONSTRUCT in JSON when JSON is acceptable at all.
-        response = self._send(self.query_url, {"query": text, **fields},
-                              "application/n-triples" if answers_a_graph(text) else "application/sparql-results+json")
+        response = self._send(self.query_url, {"query": text, **fields}, self._accept(text, _ACCEPT_ROWS))
         body = _read_all(response)
         if _media_type(response) == "application/n-triples":
             return parse_rdf(body, "ntriples")
@@ -227,32 +229,44 @@ class SparqlHttpStore:
         closed) at ``row_limit`` rows or at ``time_limit`` seconds, whichever comes first;
         the engine's own time limit stops its work.
         """
-        refuse_what_a_public_query_may_not_do(text)
+        shape = check_public_query(text)
         if self.engine == "virtuoso":
             # Virtuoso's query endpoint runs an update sent as a query: the text must parse
-            # as one SPARQL query (Oxigraph's parser, on an empty store) and may not call
-            # Virtuoso's own functions. (Oxigraph server's query endpoint parses queries
-            # only, so there the engine's refusal is the check.)
-            check_is_one_query(text, base_iri)
-            if _ENGINE_BUILTINS.search(text):
+            # as one SPARQL query (Oxigraph's parser, on an empty store: query_kind) and may
+            # not call Virtuoso's own functions. (Oxigraph server's query endpoint parses
+            # queries only, so there the engine's refusal is the check.)
+            unknown_function = None
+            try:
+                query_kind(text, base_iri)
+            except BadInput as error:
+                if error.code == "sparql_syntax" and is_update(text):
+                    raise refuse_update() from None
+                if error.code != "query_failed":
+                    raise
+                unknown_function = error  # Oxigraph knows no bif: function either
+            if names_an_iri_in(text, _ENGINE_FUNCTIONS):
                 raise BadInput("the engine's own functions (bif:, sql:) are not allowed here",
                                code="builtin_refused")
+            if unknown_function is not None:
+                raise unknown_function
         if named_graphs is not None and default_graphs is None:
             default_graphs = [_EMPTY_GRAPH]  # Protocol 2.1.4: named graphs only, empty default
-        union = default_graphs is None and not states_its_dataset(text)
+        union = default_graphs is None and not shape.states_its_dataset
         fields = self._dataset(union, default_graphs, named_graphs)
         if base_iri is not None and self.engine == "oxigraph":
             text = f"BASE <{base_iri}>\n{text}"
         deadline = time.monotonic() + time_limit
         # Line formats, so that rows are counted as they arrive (Virtuoso's TSV is not
         # standard: it answers solutions as JSON, counted after reading).
-        accept = ("application/n-triples" if answers_a_graph(text)
-                  else "application/sparql-results+json" if self.engine == "virtuoso"
-                  else "text/tab-separated-values")
+        accept = self._accept(text, _ACCEPT_ROWS if self.engine == "virtuoso" else _ACCEPT_LINES, base_iri)
         try:
             response = self._send(self.query_url, {"query": text, **fields}, accept, timeout=time_limit)
         except _EngineTimeout:
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except BadInput as error:
+            if error.code == "sparql_syntax" and is_update(text):
+                raise refuse_update() from None
+            raise
         media_type = _media_type(response)
         kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
         name = formats.get(kind)
@@ -293,6 +307,13 @@ class SparqlHttpStore:
 
     # -- the protocol -------------------------------------------------------------------------
 
+    def _accept(self, text: str, by_kind: Mapping[str, str], base_iri: str | None = None) -> str:
+        """The Accept header for ``text``: both kinds for Oxigraph server (it answers by
+        the form its parser reads), the one of its form elsewhere (:func:`query_kind`)."""
+        if self.engine == "oxigraph":
+            return f"{by_kind[SOLUTIONS]}, {by_kind[GRAPH]}"
+        return by_kind[query_kind(text, base_iri)]
+
     def _dataset(self, union: bool, default_graphs, named_graphs) -> dict:
         fields: dict = {}
         if default_graphs is not None:
@@ -311,8 +332,7 @@ class SparqlHttpStore:
         except socket.timeout:
             raise _EngineTimeout(f"the store at {url} did not answer in time") from None
         except (OSError, http.client.HTTPException) as error:
-            raise RoboEarthError(f"the store at {url} cannot be reached: {error}",
-                                 code="store_unavailable") from None
+            raise StoreUnavailable(f"the store at {url} cannot be reached: {error}") from None
         if response.status >= 400:
             message = _read_all(response)[:400].decode("utf-8", "replace").strip()
             if response.status in (400, 406, 415) or "syntax" in message.lower() or "SP030" in message:
