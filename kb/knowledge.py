@@ -12,6 +12,7 @@ from kb.blobs import open_blob_store
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
 from kb.locks import SharedLock
+from kb.sparql.admission import Admission
 from kb.sparql.named import NamedQuery, load_named_queries
 from kb.sparql.workers import QueryJob, QueryWorkerPool
 from kb.sparql.results import Answer, negotiate
@@ -67,6 +68,12 @@ class KnowledgeBase:
         self._components_lock = threading.Lock()
         self._query_workers: QueryWorkerPool | None = None
         self._query_workers_lock = threading.Lock()
+        #: The gate of public queries (workers on disk, queries sent to a remote engine).
+        self._admission = (Admission(self.settings.query_workers, queue_size=self.settings.query_queue,
+                                     client_share=self.settings.query_client_share,
+                                     what="query workers" if not isinstance(self.store, SparqlHttpStore)
+                                     else "places for queries to the store")
+                           if self.settings.query_workers else None)
         self._closed = False
 
     def component(self, factory: Callable[[KnowledgeBase], T]) -> T:
@@ -167,11 +174,14 @@ class KnowledgeBase:
         the default graph is the union of all graphs (or the query's own ``FROM``).
 
         On the on-disk store the query runs in a worker process that is killed at the
-        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped; it
-        waits for a worker in the bounded queue, under the share of the client named by
-        :data:`kb.sparql.workers.QUERY_CLIENT`. On the in-memory store (tests) or with
-        ``query_workers = 0`` it runs in the calling thread, and the time limit is only
-        checked as the answer is written.
+        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped; on
+        a store on a SPARQL server it goes to the engine, whose own time limit stops it.
+        Either way it first waits for one of ``query_workers`` places in the bounded queue
+        (:mod:`kb.sparql.admission`), under the share of the client named by
+        :data:`kb.sparql.admission.QUERY_CLIENT`; its time limit starts once it has its
+        place. On the in-memory store (tests) or with ``query_workers = 0`` it runs in the
+        calling thread without admission, and the time limit is only checked as the
+        answer is written.
 
         Raises
         ------
@@ -195,6 +205,10 @@ class KnowledgeBase:
         limits = {"row_limit": self.settings.query_row_limit,
                   "time_limit": self.settings.query_time_limit,
                   "base_iri": self.settings.base_iri}
+        if isinstance(self.store, SparqlHttpStore) and self._admission is not None:
+            with self._admission.admitted():  # the store's clock starts inside
+                return self.store.answer(text, formats=formats, default_graphs=default_graphs,
+                                         named_graphs=named_graphs, **limits)
         workers = self._worker_pool()
         if workers is None:
             return self.store.answer(text, formats=formats, default_graphs=default_graphs,
@@ -217,8 +231,7 @@ class KnowledgeBase:
                 self._query_workers = QueryWorkerPool(
                     path, self.settings.query_workers,
                     memory_limit_mib=self.settings.query_memory_limit,
-                    queue_size=self.settings.query_queue,
-                    client_share=self.settings.query_client_share)
+                    admission=self._admission)
             return self._query_workers
 
     def close(self) -> None:
@@ -230,4 +243,6 @@ class KnowledgeBase:
             workers, self._query_workers = self._query_workers, None
         if workers is not None:
             workers.close()
+        if self._admission is not None:
+            self._admission.close()
         self.store.close()

@@ -114,8 +114,10 @@ SETTINGS: tuple[Setting, ...] = (
             "Most result rows (or triples) a public SPARQL query may return.", _positive_int),
     Setting("query_workers", 4,
             "Worker processes that run public SPARQL queries on the on-disk store, each "
-            "killed and replaced when a query passes the time limit; 0 runs queries in the "
-            "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
+            "killed and replaced when a query passes the time limit; on a remote store, how "
+            "many public queries one process sends the engine at once; 0 runs queries in the "
+            "server's threads without admission, where an on-disk aggregate cannot be "
+            "stopped.", _non_negative_int),
     Setting("query_memory_limit", 1024,
             "MiB by which one query may grow its worker's resident memory (over what the "
             "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "

@@ -12,7 +12,7 @@ import kb
 from kb.errors import Forbidden, Unauthorized
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
-from kb.sparql.workers import QUERY_CLIENT
+from kb.sparql.admission import QUERY_CLIENT
 from server.errors import register_error_handlers
 
 _EXTENSION = "roboearth"

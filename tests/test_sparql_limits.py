@@ -204,6 +204,70 @@ def test_admission_a_bounded_queue_a_share_per_client_and_no_time_lost_waiting(s
         assert elapsed > TIME_LIMIT
 
 
+@pytest.fixture(scope="module")
+def remote_server(tmp_path_factory, engine_servers):
+    """The service on Oxigraph server: one place for queries sent to the engine, three in
+    the queue, a client's share one place in it."""
+    from kb.store.sparql_http import SparqlHttpStore
+    from tests import engines
+
+    engine = engine_servers("oxigraph-server")
+    store = SparqlHttpStore(engine.query_url, engine.update_url)
+    engines.clear(store)
+    store.close()
+    root = tmp_path_factory.mktemp("remote-limits")
+    environment = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
+                   "ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "1",
+                   "ROBOEARTH_QUERY_QUEUE": "3"}
+    with running_server(root / "data", root / "gunicorn.log", environment=environment,
+                        gunicorn=True) as live:
+        yield live
+
+
+def test_admission_of_queries_to_a_remote_store_is_the_same_gate(remote_server):
+    server = remote_server
+    assert _get(_query_url(server, SHORT))[0] == 200
+    outcomes: dict[str, tuple] = {}
+
+    def send(name: str, text: str, client: str) -> threading.Thread:
+        def run():
+            outcomes[name] = _get_with_headers(_query_url(server, text), client=client)
+        thread = threading.Thread(target=run)
+        thread.start()
+        time.sleep(0.3)  # in this order
+        return thread
+
+    sent = [send("a: runaway", ENDLESS, "127.0.0.2"),   # takes the one place
+            send("b: runaway", ENDLESS, "127.0.0.3"),   # waits (first in the queue)
+            send("c: short", SHORT, "127.0.0.4")]       # waits behind both runaways
+    # Refused at once: c holds its one place in the queue; then d takes the last place
+    # and e finds none.
+    refused_c = _get_with_headers(_query_url(server, SHORT), client="127.0.0.4")
+    sent.append(send("d: short", SHORT, "127.0.0.5"))
+    refused_e = _get_with_headers(_query_url(server, SHORT), client="127.0.0.6")
+    assert sent[0].is_alive() and sent[1].is_alive(), "the runaways ended before the refusals"
+    for status, body, _, headers in (refused_c, refused_e):
+        assert status == 503 and json.loads(body)["error"]["code"] == "query_queue_full"
+        assert int(headers["Retry-After"]) >= 1
+    assert "this client holds" in json.loads(refused_c[1])["error"]["message"]
+    assert "places are taken" in json.loads(refused_e[1])["error"]["message"]
+    assert _get(f"{server.url}/healthz")[0] == 200  # a short request waits for no place
+    for thread in sent:
+        thread.join(timeout=60)
+
+    # Each runaway had its whole time limit once it was sent to the engine (the second
+    # waited for the first) and was stopped at it.
+    for name in ("a: runaway", "b: runaway"):
+        status, body, elapsed, _ = outcomes[name]
+        assert status == 503 and json.loads(body)["error"]["code"] == "query_timeout", (name, body)
+    assert outcomes["b: runaway"][2] > 1.5 * TIME_LIMIT
+    # The short ones waited for both (past their own limit) and were answered all the same.
+    for name in ("c: short", "d: short"):
+        status, _, elapsed, _ = outcomes[name]
+        assert status == 200, (name, outcomes[name][1])
+        assert elapsed > TIME_LIMIT
+
+
 # -- the pool itself, without HTTP ------------------------------------------------------
 
 def test_the_pool_kills_a_runaway_replaces_it_and_closes_cleanly(tmp_path):

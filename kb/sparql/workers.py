@@ -25,12 +25,9 @@ interface that is down), so even a SERVICE call that got past
 :func:`kb.sparql.checks.check_public_query` cannot connect anywhere. Where either is not
 available (not Linux, no privilege for a namespace) the worker logs it when it starts.
 
-Admission: a query takes a worker if one is free, else waits in a queue of at most
-``queue_size`` places and is refused at once (:class:`kb.errors.ServiceBusy`, 503 with
-``Retry-After``) when that is full. One client (the server names it by token or address,
-see :data:`QUERY_CLIENT`) holds at most ``client_share`` of the workers and of the queue's
-places; past its share its queries wait for its own to end while other clients' go
-first. The time limit starts when the worker takes the query, not while it waits.
+Admission is :class:`kb.sparql.admission.Admission`, one place per worker: a query that
+holds a place always finds an idle worker (or starts the pool). The time limit starts when
+the worker takes the query, not while it waits for its place.
 
 The pool is started on the first query, not with the server, and :meth:`close` ends every
 worker. The in-memory store cannot be shared with another process; the knowledge base
@@ -43,7 +40,6 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
-import math
 import os
 import pickle
 import select
@@ -53,21 +49,17 @@ import subprocess
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 
 import kb.errors
-from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, ServiceBusy, StoreUnavailable
+from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, StoreUnavailable
+from kb.sparql.admission import Admission
 from kb.sparql.results import Answer, Negotiated
 
 log = logging.getLogger(__name__)
-
-#: Who is asking, for the per-client share of the workers: the server sets it for each
-#: request (``token:NAME`` or ``address:IP``); callers outside a request share one name.
-QUERY_CLIENT: ContextVar[str] = ContextVar("query_client", default="local")
 
 _HEADER = struct.Struct("!Q")
 
@@ -78,9 +70,6 @@ _GRACE = 0.2
 _START_LIMIT = 60.0
 #: Seconds between two looks at a busy worker's memory.
 _MEMORY_CHECK_INTERVAL = 0.1
-#: Seconds a refused client is told to wait: a place is usually free again within
-#: milliseconds (short queries); under a runaway load, asking again costs one cheap refusal.
-_RETRY_AFTER = 1
 _PAGE_SIZE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 _OVER_MEMORY = object()
 
@@ -102,39 +91,35 @@ class QueryJob:
 class QueryWorkerPool:
     """At most ``size`` worker processes answering queries on the store at ``store_path``.
 
-    Thread-safe: each request thread is admitted (see the module's docstring), takes an
-    idle worker (or starts the pool), hands it the job and waits for its answer until the
-    job's time limit.
+    Thread-safe: each request thread is admitted by ``admission`` (one place per worker),
+    takes an idle worker (or starts the pool), hands it the job and waits for its answer
+    until the job's time limit.
 
     Parameters
     ----------
     memory_limit_mib:
         How much a worker's resident memory may grow while it answers one query (0: no
         limit).
-    queue_size:
-        Most queries waiting for a worker; one more is refused at once.
-    client_share:
-        Fraction (0, 1] of the workers, and of the queue's places, one client may hold.
+    admission:
+        The gate of the service's public queries, of ``size`` places (by default one
+        without a queue: a query finding every worker busy is refused).
     """
 
     def __init__(self, store_path: str | Path, size: int, *, memory_limit_mib: int = 0,
-                 queue_size: int = 0, client_share: float = 1.0) -> None:
+                 admission: Admission | None = None) -> None:
         if size < 1:
             raise ValueError(f"a query worker pool needs at least one worker, got {size}")
-        if not 0 < client_share <= 1:
-            raise ValueError(f"a client's share of the workers is in (0, 1], got {client_share}")
+        if admission is not None and admission.size != size:
+            raise ValueError(f"the pool's {size} workers need an admission of {size} places, "
+                             f"not {admission.size}")
         self.store_path = Path(store_path)
         self.size = size
         self.memory_limit_mib = memory_limit_mib  #: 0: no limit
-        self.queue_size = queue_size
-        self.workers_per_client = max(1, math.floor(client_share * size))
-        self.places_per_client = max(1, math.floor(client_share * queue_size)) if queue_size else 0
+        self.admission = admission or Admission(size, what="query workers")
         self._idle: deque[_Worker] = deque()
         self._all: set[_Worker] = set()
         self._changed = threading.Condition()
         self._closed = False
-        self._waiting: deque[tuple[object, str]] = deque()  # (ticket, client), first come first
-        self._held: Counter[str] = Counter()  # client -> workers it holds
         # Every worker is started by this one thread: a worker's parent-death signal fires
         # when the thread that started it ends, and this one lives as long as the pool.
         self._spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="query-workers")
@@ -142,7 +127,8 @@ class QueryWorkerPool:
 
     def answer(self, job: QueryJob, client: str | None = None) -> Answer:
         """The serialised answer to ``job``, within ``job.time_limit`` seconds of a worker
-        taking it; ``client`` (:data:`QUERY_CLIENT` if omitted) names who asks.
+        taking it; ``client`` (:data:`kb.sparql.admission.QUERY_CLIENT` if omitted) names
+        who asks.
 
         Raises
         ------
@@ -156,16 +142,8 @@ class QueryWorkerPool:
             Whatever the store raised for the query (``BadInput``, ``NotAcceptable``,
             ``StoreUnavailable`` ...), re-raised here with its class, code and message.
         """
-        client = QUERY_CLIENT.get() if client is None else client
-        worker = self._admit(client, job)
-        try:
-            return self._answer_on(worker, job)
-        finally:
-            with self._changed:
-                self._held[client] -= 1
-                if not self._held[client]:
-                    del self._held[client]
-                self._changed.notify_all()
+        with self.admission.admitted(client):
+            return self._answer_on(self._take(job.generation), job)
 
     def _answer_on(self, worker: _Worker, job: QueryJob) -> Answer:
         try:
@@ -215,63 +193,29 @@ class QueryWorkerPool:
             self._all.clear()
             self._idle.clear()
             self._changed.notify_all()
+        self.admission.close()
         for worker in workers:
             worker.stop(kill=worker not in idle)
         self._spawner.shutdown(wait=False)
 
     # -- the pool ---------------------------------------------------------------------
 
-    def _admit(self, client: str, job: QueryJob) -> _Worker:
-        """A worker for ``client``'s query, once it is this query's turn."""
-        ticket = object()
+    def _take(self, generation: int) -> _Worker:
+        """An idle worker for an admitted query (the admission holds one place per worker,
+        so there is one, or the pool has not started yet)."""
         with self._changed:
             self._check_open()
-            if self._may_take(client, ahead_of=len(self._waiting)):
-                return self._take(client, job.generation)
-            mine = sum(1 for _, waiting in self._waiting if waiting == client)
-            if len(self._waiting) >= self.queue_size or mine >= self.places_per_client:
-                raise ServiceBusy(
-                    f"all {self.size} query workers are busy and "
-                    + (f"the queue's {self.queue_size} places are taken"
-                       if len(self._waiting) >= self.queue_size else
-                       f"this client holds its {self.places_per_client} places in the queue")
-                    + "; try again later (settings ROBOEARTH_QUERY_QUEUE, ROBOEARTH_QUERY_CLIENT_SHARE)",
-                    code="query_queue_full", retry_after=_RETRY_AFTER)
-            self._waiting.append((ticket, client))
-            try:
-                while True:
-                    self._changed.wait()
-                    self._check_open()
-                    position = next(index for index, (waiting, _) in enumerate(self._waiting)
-                                    if waiting is ticket)
-                    if self._may_take(client, ahead_of=position):
-                        return self._take(client, job.generation)
-            finally:
-                self._waiting = deque(entry for entry in self._waiting if entry[0] is not ticket)
-                self._changed.notify_all()
-
-    def _may_take(self, client: str, *, ahead_of: int) -> bool:
-        """Whether ``client`` may take a worker now, no eligible query of the first
-        ``ahead_of`` waiting ones being before it (one whose client is at its share is
-        passed over)."""
-        if not (self._idle or len(self._all) < self.size):
-            return False
-        if self._held[client] >= self.workers_per_client:
-            return False
-        return not any(self._held[waiting] < self.workers_per_client
-                       for _, waiting in list(self._waiting)[:ahead_of])
-
-    def _take(self, client: str, generation: int) -> _Worker:
-        self._held[client] += 1
-        if self._idle:
-            return self._idle.pop()
-        # Start the whole pool at once: spawning is cheap (the imports happen in the
-        # children, in parallel), and a second query arriving while the first runs should
-        # find a worker that is already warm.
-        new = [self._start(generation) for _ in range(self.size - len(self._all))]
-        self._all.update(new)
-        self._idle.extendleft(new[1:])
-        return new[0]
+            if self._idle:
+                return self._idle.pop()
+            if len(self._all) >= self.size:
+                raise AssertionError("an admitted query found no worker: admission and pool disagree")
+            # Start the whole pool at once: spawning is cheap (the imports happen in the
+            # children, in parallel), and a second query arriving while the first runs
+            # should find a worker that is already warm.
+            new = [self._start(generation) for _ in range(self.size - len(self._all))]
+            self._all.update(new)
+            self._idle.extendleft(new[1:])
+            return new[0]
 
     def _start(self, generation: int) -> _Worker:
         return self._spawner.submit(_Worker.start, self.store_path, generation).result()
