@@ -22,9 +22,9 @@ from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
-RESOURCE_KINDS = ("environments", "robots", "maps")
+RESOURCE_KINDS = ("environments", "robots", "maps", "events", "jobs", "subscriptions", "deliveries")
 
-__all__ = ["KnowledgeBase", "RESOURCE_KINDS"]
+__all__ = ["KnowledgeBase", "RESOURCE_KINDS", "without_claims_on"]
 
 T = TypeVar("T")
 
@@ -95,9 +95,7 @@ class KnowledgeBase:
         """The uploaded ``triples`` that are not about the service's own IRIs, and how many
         were left out: an upload may not speak for another resource (a robot's record, a
         map, an environment's floor height)."""
-        ours = self.settings.base_iri
-        kept = [triple for triple in triples if not str(triple[0]).startswith(ours)]
-        return kept, len(triples) - len(kept)
+        return without_claims_on(triples, self.settings.base_iri)
 
     @property
     def generation(self) -> int:
@@ -235,14 +233,28 @@ class KnowledgeBase:
             return self._query_workers
 
     def close(self) -> None:
-        """End the query workers, then release the store. Closing twice does nothing."""
+        """End the components' threads (any with a ``close``) and the query workers, then
+        release the store. Closing twice does nothing."""
         with self._query_workers_lock:
             if self._closed:
                 return
             self._closed = True
             workers, self._query_workers = self._query_workers, None
+        with self._components_lock:
+            components = list(self._components.values())
+        for component in components:  # their threads first: they use the store
+            stop = getattr(component, "close", None)
+            if stop is not None:
+                stop()
         if workers is not None:
             workers.close()
         if self._admission is not None:
             self._admission.close()
         self.store.close()
+
+
+def without_claims_on(triples: list[Triple], base_iri: str) -> tuple[list[Triple], int]:
+    """The ``triples`` whose subject is not under ``base_iri``, and how many were left out
+    (:meth:`KnowledgeBase.without_claims_on_own_iris`, for work done away from the knowledge base)."""
+    kept = [triple for triple in triples if not str(triple[0]).startswith(base_iri)]
+    return kept, len(triples) - len(kept)

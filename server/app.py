@@ -11,6 +11,7 @@ from flask import Flask, current_app, jsonify, request
 import kb
 from kb.errors import Forbidden, Unauthorized
 from kb.knowledge import KnowledgeBase
+from kb.service.descriptions import description_runner
 from kb.settings import Settings
 from kb.sparql.admission import QUERY_CLIENT
 from server.errors import register_error_handlers
@@ -57,9 +58,19 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         # A knowledge base made here is this process's to close: flush the store and end
         # the query workers when the server exits (gunicorn's worker, `roboearth serve`).
         atexit.register(knowledge_base.close)
+        # Uploaded descriptions are read in children of a forkserver: start it now, so that
+        # the first upload does not wait for its imports.
+        knowledge_base.component(description_runner).warm()
     # Werkzeug refuses bodies over this before a view reads them (answered as 413).
     app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
     init_knowledge_base(app, knowledge_base)
+    if ready is None:
+        from kb.service.background import background_work
+
+        # Remaking maps, webhook deliveries and expiry run in this process's threads
+        # (ROBOEARTH_BACKGROUND_WORKERS=0 for none); they take their work from the store.
+        # A ready knowledge base (a test's) starts them itself when it wants them.
+        background_work(knowledge_base).start()  # knowledge_base.close() stops them
 
     from server.api import api
     from server.sparql import sparql

@@ -8,7 +8,8 @@ from rdflib.namespace import RDFS
 
 from kb.service.environments import environment_record, list_environments
 from kb.errors import BadInput, NotFound, RoboEarthError
-from kb.mapping.grid import difference_png, read_map_server
+from kb.mapping.grid import CHANGE_RGB, difference_png, read_map_server
+from kb.service.descriptions import validate_upload
 from kb.service.maps import map_file, read_map
 from kb.service.robots import list_robots, robot_record
 from kb.service.requests import MapRequest, map_service
@@ -25,6 +26,17 @@ def measure(value):
     if isinstance(value, float):
         return f"{value:.4f}".rstrip("0").rstrip(".") if value == value else "NaN"
     return "" if value is None else value
+
+
+#: What each change colour means, for every legend (the colours are CHANGE_RGB's).
+CHANGE_LABELS = {"newly_occupied": "newly occupied", "newly_free": "newly free",
+                 "now_unknown": "changed to unknown"}
+
+
+@ui.app_template_global()
+def change_legend() -> list[tuple[str, str, str]]:
+    """(name, label, CSS colour) of each kind of change, in the PNGs' colours."""
+    return [(name, CHANGE_LABELS[name], "#%02x%02x%02x" % rgb) for name, rgb in CHANGE_RGB.items()]
 
 
 @ui.get("/")
@@ -204,23 +216,18 @@ def _cell(term) -> dict:
 
 @ui.route("/validate", methods=["GET", "POST"])
 def validate():
-    report, error = None, None
+    report, error, status = None, None, 200
     if request.method == "POST":
-        from kb.robot.validate import validate_description
-
         upload = request.files.get("description")
         if upload is None or not upload.filename:
-            error = "choose a file to validate"
+            error, status = "choose a file to validate", 400
         else:
             try:
-                from kb.robot.packages import PackageLimits
                 from server.api import description_fields
 
-                settings = current_kb().settings
-                report = validate_description(upload.read(), upload.filename,
-                                              max_bytes=settings.max_upload_bytes,
-                                              limits=PackageLimits.from_settings(settings),
-                                              **description_fields()).to_json()
+                report = validate_upload(current_kb(), upload.read(), upload.filename,
+                                         **description_fields()).to_json()
             except RoboEarthError as failure:
-                error = failure.message
-    return render_template("validate.html", report=report, error=error)
+                # The page says why, with the status the API would answer (413 at a limit).
+                error, status = failure.message, failure.status
+    return render_template("validate.html", report=report, error=error), status

@@ -18,14 +18,14 @@ import pytest
 from click.testing import CliRunner
 
 from kb.errors import BadInput, PayloadTooLarge
-from kb.mapping.octomap import OctoMap, read_octomap, write_ot
+from kb.mapping.octomap import read_octomap, write_ot
 from kb.mapping.scan_files import read_scan_file
 from kb.mapping.scans import (Scan, SensorModel, encode_octomap, insert_scans,
                               quaternion_from_euler, scan_update)
 from kb.service.demo import hospital_room_scan
 from server.cli import main
 from tests.conftest import shared_file
-from tests.octomap_reference import inserted_by_octomap, tree_leaves
+from tests.octomap_reference import assert_same_leaves, inserted_by_octomap, sorted_leaves, tree_leaves
 
 LIMITS = {"max_points": 10_000_000, "max_bytes": 1 << 30}
 HIT, MISS = np.float32(np.log(0.7 / 0.3)), np.float32(np.log(0.4 / 0.6))
@@ -44,21 +44,6 @@ def as_scan(points, pose) -> Scan:
     return Scan(points, pose[:3], quaternion_from_euler(*pose[3:]))
 
 
-def sorted_leaves(octomap: OctoMap):
-    order = np.lexsort((octomap.origin[:, 2], octomap.origin[:, 1], octomap.origin[:, 0]))
-    return (octomap.origin[order].astype(np.int64), octomap.size[order].astype(np.int64),
-            octomap.log_odds[order])
-
-
-def assert_same_leaves(ours: OctoMap, reference) -> None:
-    reference = reference.sorted()
-    corner, size, log_odds = sorted_leaves(ours)
-    assert corner.shape == reference.corner.shape
-    np.testing.assert_array_equal(corner, reference.corner)
-    np.testing.assert_array_equal(size, reference.size)
-    np.testing.assert_array_equal(log_odds, reference.log_odds)  # float32, bit for bit
-
-
 # -- worked on paper -------------------------------------------------------------------
 
 def test_a_ray_along_x_frees_the_voxels_before_its_end_and_occupies_the_end():
@@ -66,7 +51,7 @@ def test_a_ray_along_x_frees_the_voxels_before_its_end_and_occupies_the_end():
     update = scan_update(np.array([[0.35, 0.05, 0.05]], np.float32),
                          np.array([0.05, 0.05, 0.05], np.float32), 0.1)
     tree = insert_scans([Scan(np.array([[0.60, 0.0, 0.0]], np.float32),
-                              [-0.25, 0.0, 0.0])], 0.1)
+                              [-0.25, 0.0, 0.0])], 0.1).octomap
     assert update.free.size == 3 and update.occupied.size == 1
     corner, size, log_odds = sorted_leaves(tree)
     assert corner[:, 0].tolist() == [-3, -2, -1, 0, 1, 2, 3]
@@ -77,7 +62,7 @@ def test_a_ray_along_x_frees_the_voxels_before_its_end_and_occupies_the_end():
 def test_an_end_point_is_never_also_freed_by_another_ray_of_the_same_scan():
     # The first ray ends in voxel 2; the second passes through it to voxel 4.
     points = np.array([[0.20, 0.0, 0.0], [0.40, 0.0, 0.0]], np.float32)  # sensor frame
-    tree = insert_scans([Scan(points, [0.05, 0.05, 0.05])], 0.1)
+    tree = insert_scans([Scan(points, [0.05, 0.05, 0.05])], 0.1).octomap
     corner, _, log_odds = sorted_leaves(tree)
     assert dict(zip(corner[:, 0].tolist(), log_odds.tolist())) == {
         0: MISS, 1: MISS, 2: HIT, 3: MISS, 4: HIT}
@@ -85,14 +70,14 @@ def test_an_end_point_is_never_also_freed_by_another_ray_of_the_same_scan():
 
 def test_a_point_beyond_max_range_frees_the_ray_up_to_that_range_only():
     tree = insert_scans([Scan(np.array([[1.05, 0.05, 0.05]], np.float32), [0.05, 0.05, 0.05])],
-                        0.1, max_range=0.5)
+                        0.1, max_range=0.5).octomap
     corner, _, log_odds = sorted_leaves(tree)
     assert corner[:, 0].tolist() == [0, 1, 2, 3, 4] and (log_odds == MISS).all()
 
 
 def test_repeated_scans_saturate_at_the_clamping_thresholds():
     scan = Scan(np.array([[0.35, 0.05, 0.05]], np.float32), [0.05, 0.05, 0.05])
-    tree = insert_scans([scan] * 10, 0.1)
+    tree = insert_scans([scan] * 10, 0.1).octomap
     low, high = SensorModel().clamp_log_odds
     _, _, log_odds = sorted_leaves(tree)
     assert log_odds.tolist() == [low, low, low, high]
@@ -102,7 +87,7 @@ def test_eight_equal_siblings_are_pruned_into_one_leaf():
     # From inside one 2×2×2 block, rays to its 8 voxels: each is an end point, none free.
     block = np.array([[x, y, z] for x in (0.05, 0.15) for y in (0.05, 0.15) for z in (0.05, 0.15)],
                      np.float32)
-    tree = insert_scans([Scan(block)], 0.1)
+    tree = insert_scans([Scan(block)], 0.1).octomap
     assert tree.leaf_count == 1
     corner, size, log_odds = sorted_leaves(tree)
     assert [0, 0, 0] in corner.tolist()
@@ -117,7 +102,7 @@ def test_a_real_scan_gives_octomaps_leaves_with_and_without_max_range():
     for resolution, max_range in ((0.2, -1.0), (0.1, 8.0)):
         reference = inserted_by_octomap([(points, (0, 0, 0, 0, 0, 0))], resolution,
                                         max_range=max_range)
-        ours = insert_scans([Scan(points)], resolution, max_range=max_range)
+        ours = insert_scans([Scan(points)], resolution, max_range=max_range).octomap
         assert_same_leaves(ours, tree_leaves(reference))
 
 
@@ -125,11 +110,11 @@ def test_demo_room_scans_from_several_poses_give_octomaps_leaves_once_and_twice(
     scans = room_scans()
     model = SensorModel(0.8, 0.3, 0.15, 0.95)
     reference = inserted_by_octomap(scans, 0.05, model=model)
-    ours = insert_scans([as_scan(*s) for s in scans], 0.05, sensor_model=model)
+    ours = insert_scans([as_scan(*s) for s in scans], 0.05, sensor_model=model).octomap
     assert_same_leaves(ours, tree_leaves(reference))
     # Into the tree as stored (.ot, full log-odds) again: octomap's tree, twice updated.
     again = insert_scans([as_scan(*s) for s in scans], 0.05, sensor_model=model,
-                         octomap=read_octomap(write_ot(ours)))
+                         octomap=read_octomap(write_ot(ours))).octomap
     assert_same_leaves(again, tree_leaves(inserted_by_octomap(scans, 0.05, tree=reference)))
 
 
@@ -144,7 +129,7 @@ def test_rotated_poses_move_points_as_octomaps_pose6d_does():
 
 
 def test_ot_written_is_read_by_octomap_with_the_same_leaves(tmp_path):
-    ours = insert_scans([as_scan(*s) for s in room_scans()[:1]], 0.05)
+    ours = insert_scans([as_scan(*s) for s in room_scans()[:1]], 0.05).octomap
     path = tmp_path / "room.ot"
     path.write_bytes(encode_octomap(ours, "ot"))
     assert_same_leaves(ours, tree_leaves(pyoctomap.OcTree(0.1).read(str(path))))
@@ -255,7 +240,7 @@ def test_bad_sensor_models_and_resolutions_are_refused():
     for resolution in (0, -1, float("nan"), "a"):
         with pytest.raises(BadInput):
             insert_scans([], resolution)
-    tree = insert_scans([], 0.1)
+    tree = insert_scans([], 0.1).octomap
     with pytest.raises(BadInput) as error:
         insert_scans([], 0.05, octomap=tree)
     assert error.value.code == "resolution_mismatch"

@@ -32,7 +32,7 @@ z for bit 2 (octomap's ``computeChildKey``).
 Untrusted input: every read is bounds-checked; a file is rejected with
 :class:`~kb.errors.BadInput` when it is truncated, has bytes after its last node,
 declares a ``size`` that is not the number of nodes it holds, more than
-:data:`MAX_NODES` nodes, a resolution that is not a finite positive number, an unknown
+:data:`MAX_NODES` nodes, a resolution outside 1 mm to 100 m, an unknown
 tree type, a node below depth 16, or a NaN log-odds. Memory is allocated only after the
 structure has been counted, so it is proportional to what the file really holds.
 """
@@ -60,6 +60,12 @@ MAX_HEADER_BYTES = 64 * 1024
 
 TREE_DEPTH = 16
 KEY_OFFSET = 32768  # octomap's tree_max_val: key of voxel index 0
+
+#: The resolutions (metres) a map may have. octomap accepts any double, but a tree of
+#: 2**16 voxels a side at 1e-300 m spans nothing, so heights in metres fall outside its key
+#: range; below 1 mm no sensor maps, above 100 m a voxel is bigger than any building.
+MIN_RESOLUTION = 0.001
+MAX_RESOLUTION = 100.0
 
 BT_HEADER = b"# Octomap OcTree binary file"
 OT_HEADER = b"# Octomap OcTree file"
@@ -133,12 +139,15 @@ class OctoMap:
         if self.tree_type not in OT_NODE_DATA_BYTES:
             raise BadInput(f"tree_type must be one of {', '.join(OT_NODE_DATA_BYTES)}, "
                            f"got {self.tree_type!r}")
-        resolution = float(self.resolution)
-        if not (math.isfinite(resolution) and resolution > 0):
-            raise BadInput(f"resolution must be a finite number > 0 metres, got {self.resolution!r}")
+        resolution = check_resolution(self.resolution)
         for name, value in (("resolution", resolution), ("origin", origin), ("size", size),
                             ("log_odds", log_odds), ("color", color)):
             object.__setattr__(self, name, value)
+        if n > 0:
+            low, high = self._bounds
+            if (low < -KEY_OFFSET).any() or (high > KEY_OFFSET).any() or (size < 1).any():
+                raise BadInput("a leaf lies outside the octree's key range [-32768, 32768) voxels "
+                               f"(the leaves span {low.tolist()} to {high.tolist()})", code="bad_octomap")
 
     @property
     def leaf_count(self) -> int:
@@ -469,10 +478,27 @@ def _read_legacy_bt(data: bytes) -> OctoMap:
     return _read_bt_stream(data, 16, size, resolution, "OcTree")
 
 
+def check_resolution(resolution: object) -> float:
+    """``resolution`` as a float, if it is a number of metres from :data:`MIN_RESOLUTION` to
+    :data:`MAX_RESOLUTION`.
+
+    Raises
+    ------
+    BadInput
+        It is not a number in that range (``bad_octomap``).
+    """
+    try:
+        value = float(resolution)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not (MIN_RESOLUTION <= value <= MAX_RESOLUTION):
+        raise BadInput(f"OctoMap resolution must be from {MIN_RESOLUTION} to {MAX_RESOLUTION:g} metres, "
+                       f"got {resolution!r}", code="bad_octomap")
+    return value
+
+
 def _check_header_values(declared_size: int, resolution: float) -> None:
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise BadInput(f"OctoMap resolution must be a finite number > 0 metres, got {resolution!r}",
-                       code="bad_octomap")
+    check_resolution(resolution)
     if declared_size > MAX_NODES:
         raise BadInput(f"OctoMap 'size' claims {declared_size} nodes, more than the "
                        f"{MAX_NODES} this service reads", code="octomap_too_large")
@@ -633,9 +659,7 @@ def write_bt(octomap: OctoMap) -> bytes:
         A leaf is misaligned, outside the tree, overlaps another, or covers the whole
         tree (which ``.bt`` cannot express).
     """
-    resolution = float(octomap.resolution)
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise BadInput(f"resolution must be a finite number > 0 metres, got {octomap.resolution!r}")
+    resolution = check_resolution(octomap.resolution)
     origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
     size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
     occupied = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1) >= np.float32(0.0)
@@ -689,49 +713,105 @@ def _inner_nodes(morton: np.ndarray, depth: np.ndarray) -> list[np.ndarray]:
 
 
 def write_ot(octomap: OctoMap) -> bytes:
-    """Encode the leaves as a full ``.ot`` file (``AbstractOcTree::write``) of an ``OcTree``.
-
-    Every node, depth first, is its float32 log-odds and a byte of which children
-    follow; an inner node holds the largest log-odds below it, as octomap keeps it
-    (``updateOccupancyChildren``). The leaves are written as given (no pruning).
+    """Encode the leaves as an ``OcTree`` ``.ot`` file, as octomap's ``write``: every node
+    depth first, its float32 log-odds then a byte whose bit ``i`` says child ``i``
+    follows. Leaves keep their log-odds exactly; an inner node carries its children's
+    maximum, as after octomap's ``updateInnerOccupancy``. Colours are not written.
 
     Raises
     ------
     BadInput
-        As :func:`write_bt`.
+        A leaf is misaligned, outside the tree, or overlaps another.
     """
+    resolution = check_resolution(octomap.resolution)
     origin = np.asarray(octomap.origin, dtype=np.int64).reshape(-1, 3)
     size = np.asarray(octomap.size, dtype=np.int64).reshape(-1)
     log_odds = np.asarray(octomap.log_odds, dtype=np.float32).reshape(-1)
-    depth = _leaf_depth(origin, size)
-    morton = _morton(origin + KEY_OFFSET)
-    inner = _inner_nodes(morton, depth)
-    # Values and child masks of inner nodes, bottom-up.
-    value = [np.full(prefixes.size, -np.inf, np.float32) for prefixes in inner]
-    mask = [np.zeros(prefixes.size, np.uint8) for prefixes in inner]
-    for k in range(TREE_DEPTH - 1, -1, -1):
-        here = depth == k + 1
-        child = morton[here] >> (3 * (TREE_DEPTH - k - 1))
-        child_value = log_odds[here]
-        if k + 1 < TREE_DEPTH:
-            child = np.concatenate([child, inner[k + 1]])
-            child_value = np.concatenate([child_value, value[k + 1]])
-        parent = np.searchsorted(inner[k], child >> 3)
-        np.maximum.at(value[k], parent, child_value)
-        np.bitwise_or.at(mask[k], parent, (1 << (child & 7)).astype(np.uint8))
-    nodes = sum(p.size for p in inner) + morton.size
-    if nodes and inner[0].size == 0:
-        raise BadInput("a tree that is one leaf (the root) cannot be written")
-    starts = np.concatenate([p << (3 * (TREE_DEPTH - k)) for k, p in enumerate(inner)] + [morton])
-    node_depth = np.concatenate([np.full(p.size, k) for k, p in enumerate(inner)] + [depth])
-    records = np.zeros(nodes, dtype=[("log_odds", "<f4"), ("children", "u1")])
-    records["log_odds"] = np.concatenate(value + [log_odds])
-    records["children"] = np.concatenate(mask + [np.zeros(morton.size, np.uint8)])
-    order = np.lexsort((node_depth, starts))  # depth first: a node before its descendants
+    if size.size == 1 and size[0] == 2 ** TREE_DEPTH and (origin == -KEY_OFFSET).all():
+        level, code = np.full(1, TREE_DEPTH, np.int64), np.zeros(1, np.int64)  # the root alone
+    else:
+        level = TREE_DEPTH - _leaf_depth(origin, size)
+        code = _morton(np.ascontiguousarray(origin + KEY_OFFSET))
+    order = np.argsort(code, kind="stable")
+    code, level, log_odds = code[order], level[order], log_odds[order]
+    if code.size > 1 and (code[1:] < code[:-1] + (np.int64(1) << (3 * level[:-1]))).any():
+        raise BadInput("leaves overlap: a leaf contains another leaf or appears twice")
+    nodes = _ot_nodes(code, level, log_odds, np.zeros(0, np.float32), np.zeros(0, np.uint8))
+    values = np.empty(nodes, np.float32)
+    masks = np.empty(nodes, np.uint8)
+    _ot_nodes(code, level, log_odds, values, masks)
+    records = np.empty(nodes, dtype=[("log_odds", "<f4"), ("children", "u1")])
+    records["log_odds"] = values
+    records["children"] = masks
     header = (f"{OT_HEADER.decode()}\n"
               "# (feel free to add / change comments, but leave the first line as it is!)\n#\n"
-              f"id OcTree\nsize {nodes}\nres {float(octomap.resolution)!r}\ndata\n").encode()
-    return header + records[order].tobytes()
+              f"id OcTree\nsize {nodes}\nres {resolution!r}\ndata\n").encode()
+    return header + records.tobytes()
+
+
+@kernel
+def _ot_nodes(code, level, log_odds, values, masks):
+    """The ``.ot`` node records (log-odds, child mask) of leaves sorted by Morton code,
+    depth first; counts them only when ``values`` is empty. Returns the node count.
+
+    Ancestors are opened as a leaf needs them (their record reserved, depth first) and
+    closed, with their children's maximum, when a leaf lies outside them.
+    """
+    write = values.shape[0] > 0
+    open_base = np.empty(TREE_DEPTH + 1, np.int64)
+    open_level = np.empty(TREE_DEPTH + 1, np.int64)
+    open_record = np.empty(TREE_DEPTH + 1, np.int64)
+    open_max = np.empty(TREE_DEPTH + 1, np.float32)
+    top = 0
+    nodes = 0
+    lowest = np.float32(-np.finfo(np.float32).max)  # getMaxChildLogOdds of no children
+    for leaf in range(code.shape[0]):
+        lo = code[leaf]
+        # Close the open nodes this leaf lies outside of, each giving its maximum up.
+        while top > 0 and (lo >> (3 * open_level[top - 1])) != (open_base[top - 1] >> (3 * open_level[top - 1])):
+            top -= 1
+            if write:
+                values[open_record[top]] = open_max[top]
+            if top > 0 and open_max[top] > open_max[top - 1]:
+                open_max[top - 1] = open_max[top]
+        if top == 0 and level[leaf] < TREE_DEPTH:
+            open_base[0] = 0
+            open_level[0] = TREE_DEPTH
+            open_record[0] = nodes
+            open_max[0] = lowest
+            if write:
+                masks[nodes] = 0
+            nodes += 1
+            top = 1
+        # Open the inner nodes between the deepest open one and the leaf.
+        while top > 0 and open_level[top - 1] - 1 > level[leaf]:
+            child_level = open_level[top - 1] - 1
+            if write:
+                masks[open_record[top - 1]] |= np.uint8(1) << np.uint8((lo >> (3 * child_level)) & 7)
+            open_base[top] = (lo >> (3 * child_level)) << (3 * child_level)
+            open_level[top] = child_level
+            open_record[top] = nodes
+            open_max[top] = lowest
+            if write:
+                masks[nodes] = 0
+            nodes += 1
+            top += 1
+        if top > 0:
+            if write:
+                masks[open_record[top - 1]] |= np.uint8(1) << np.uint8((lo >> (3 * level[leaf])) & 7)
+            if log_odds[leaf] > open_max[top - 1]:
+                open_max[top - 1] = log_odds[leaf]
+        if write:
+            values[nodes] = log_odds[leaf]
+            masks[nodes] = 0
+        nodes += 1
+    while top > 0:
+        top -= 1
+        if write:
+            values[open_record[top]] = open_max[top]
+        if top > 0 and open_max[top] > open_max[top - 1]:
+            open_max[top - 1] = open_max[top]
+    return nodes
 
 
 def max_likelihood(octomap: OctoMap, clamp_min: float = float(FREE_LOG_ODDS),
@@ -759,12 +839,18 @@ def _leaf_depth(origin: np.ndarray, size: np.ndarray) -> np.ndarray:
     return TREE_DEPTH - np.log2(size).round().astype(np.int64)
 
 
-def _morton(key: np.ndarray) -> np.ndarray:
-    """Interleave the 16 key bits of x, y, z (x lowest), octomap's child order."""
+@kernel
+def _morton(key):
+    """Interleave the 16 key bits of x, y, z (x lowest), octomap's child order: the
+    Morton code of each row of ``key`` (octomap keys), so that a depth-first walk of the
+    tree lists leaves by increasing code."""
     code = np.zeros(key.shape[0], np.int64)
-    for bit in range(TREE_DEPTH):
-        for axis in range(3):
-            code |= ((key[:, axis] >> bit) & 1) << (3 * bit + axis)
+    for row in range(key.shape[0]):
+        value = np.int64(0)
+        for bit in range(TREE_DEPTH):
+            for axis in range(3):
+                value |= ((np.int64(key[row, axis]) >> bit) & 1) << (3 * bit + axis)
+        code[row] = value
     return code
 
 
