@@ -232,6 +232,8 @@ def test_substitution_for_a_server_binds_terms_not_text():
     assert substituted(text, {"g": "<http://x/g>"}) == (
         'SELECT (<http://x/g> AS ?g) (COUNT(?s) AS ?n) WHERE { GRAPH <http://x/g> { ?s ?p "?g" } # ?g\n } '
         'GROUP BY (<http://x/g>)')
+    assert substituted("SELECT ?a WHERE { ?a ?p ?o } ORDER BY ?a DESC(?a) LIMIT 2", {"a": "<x:a>"}) == (
+        "SELECT (<x:a> AS ?a) WHERE { <x:a> ?p ?o } ORDER BY (<x:a>) DESC(<x:a>) LIMIT 2")
     with pytest.raises(ValueError):
         substituted("SELECT * WHERE { ?g ?p ?o }", {"g": "<http://x/g>"})
     with pytest.raises(ValueError):
@@ -241,7 +243,9 @@ def test_substitution_for_a_server_binds_terms_not_text():
 #: Values for the parameters the service's own requests leave unbound in this test.
 _FALLBACK_VALUES = {"kind": [Literal("navigation"), Literal("localization")], "maxHeight": [Literal(2.0)],
                     "minLayer": [Literal(0)], "maxLayer": [Literal(40)], "threshold": [Literal(0.5)],
-                    "roomNumber": [Literal("3001")]}
+                    "roomNumber": [Literal("3001")], "state": [Literal("pending"), Literal("done")],
+                    "after": [Literal("")], "before": [Literal("~")],
+                    "subscription": [URIRef("http://localhost:5000/kb/subscriptions/none")]}
 
 
 def test_substitution_by_text_answers_as_oxigraph_substitutions_for_every_named_query(knowledge_base):

@@ -81,8 +81,8 @@ _NOT_SYNTAX = re.compile(
 _VARIABLE = re.compile(r"[?$]([A-Za-z_][A-Za-z0-9_]*)")
 _SELECT = re.compile(r"\bSELECT\b", re.IGNORECASE)
 _WHERE_GROUP = re.compile(r"\bWHERE\s*\{", re.IGNORECASE)
-_GROUP_BY = re.compile(r"\bGROUP\s+BY\b(.*?)(?=\b(HAVING|ORDER|LIMIT|OFFSET|VALUES)\b|$)",
-                       re.IGNORECASE | re.DOTALL)
+_CONDITIONS = re.compile(r"\b(?:GROUP|ORDER)\s+BY\b(.*?)(?=\b(GROUP|HAVING|ORDER|LIMIT|OFFSET|VALUES)\b|$)",
+                         re.IGNORECASE | re.DOTALL)
 _AS_BEFORE = re.compile(r"\bAS\s*$", re.IGNORECASE)
 
 
@@ -90,8 +90,8 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
     """The service's own query ``text`` with each variable named in ``terms`` replaced by
     its term (SPARQL text), the way Oxigraph's substitutions bind a variable before
     evaluation: in the ``SELECT`` projection a bare ``?name`` becomes ``(TERM AS ?name)``,
-    so answers still bind it, and in ``GROUP BY`` it becomes ``(TERM)`` (a constant group
-    condition). Never for a caller's text.
+    so answers still bind it, and in ``GROUP BY`` or ``ORDER BY`` it becomes ``(TERM)`` (a
+    constant condition; a bare term is not one). Never for a caller's text.
 
     Raises
     ------
@@ -105,8 +105,7 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
     projection = (select.end(), where.end() if where else len(masked)) if select else (0, 0)
     if select and masked[projection[0]:projection[1]].strip().split()[:1] in (["*"], ["DISTINCT", "*"]):
         raise ValueError("a query that projects * cannot be given bindings")
-    grouping = _GROUP_BY.search(masked)
-    group_by = grouping.span(1) if grouping else (0, 0)
+    conditions = [match.span(1) for match in _CONDITIONS.finditer(masked)]
     pieces, last, depth = [], 0, 0
     for position, character in enumerate(masked):
         if character == "(":
@@ -121,10 +120,10 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
             if _AS_BEFORE.search(masked[:position]):
                 raise ValueError(f"the bound variable ?{match.group(1)} is the target of AS")
             in_projection = projection[0] <= position < projection[1] and depth == 0
-            in_group_by = group_by[0] <= position < group_by[1] and depth == 0
+            in_conditions = depth == 0 and any(start <= position < end for start, end in conditions)
             pieces.append(text[last:position])
             pieces.append(f"({term} AS ?{match.group(1)})" if in_projection
-                          else f"({term})" if in_group_by else term)
+                          else f"({term})" if in_conditions else term)
             last = match.end()
     pieces.append(text[last:])
     return "".join(pieces)
