@@ -11,11 +11,14 @@ from typing import TypeVar
 from kb.blobs import open_blob_store
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
+from kb.locks import SharedLock
+from kb.sparql.admission import Admission
 from kb.sparql.named import NamedQuery, load_named_queries
 from kb.sparql.workers import QueryJob, QueryWorkerPool
 from kb.sparql.results import Answer, negotiate
 from kb.settings import Settings
 from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer
+from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 
 #: Resource kinds and the IRI path segment each is minted under.
@@ -50,19 +53,27 @@ class KnowledgeBase:
             self.store = store
         elif in_memory:
             self.store = OxigraphStore(None)
+        elif self.settings.store != "embedded":
+            self.store = SparqlHttpStore(self.settings.store, self.settings.store_update or None)
         else:
             self.store = OxigraphStore(data / "store")
         self.blobs = open_blob_store(self.settings)
         self.tokens = TokenRegistry(data)
         self.queries: dict[str, NamedQuery] = load_named_queries()
         #: Held around every check-then-write of a resource (does it exist? then store it),
-        #: so two uploads of one uid cannot both pass the check. One process writes the
-        #: store (pyoxigraph's on-disk store admits one), so a lock in it is enough.
-        self.writing = threading.RLock()
+        #: so two uploads of one uid cannot both pass the check, in this process or in any
+        #: other that shares the data folder (several processes on a remote store).
+        self.writing = SharedLock(data / "locks" / "writing.lock")
         self._components: dict = {}
         self._components_lock = threading.Lock()
         self._query_workers: QueryWorkerPool | None = None
         self._query_workers_lock = threading.Lock()
+        #: The gate of public queries (workers on disk, queries sent to a remote engine).
+        self._admission = (Admission(self.settings.query_workers, queue_size=self.settings.query_queue,
+                                     client_share=self.settings.query_client_share,
+                                     what="query workers" if not isinstance(self.store, SparqlHttpStore)
+                                     else "places for queries to the store")
+                           if self.settings.query_workers else None)
         self._closed = False
 
     def component(self, factory: Callable[[KnowledgeBase], T]) -> T:
@@ -90,8 +101,10 @@ class KnowledgeBase:
     def generation(self) -> int:
         """A number that grows with every write to the store.
 
-        Caches of derived answers key on it, so any write makes them stale at once.
-        (pyoxigraph's on-disk store admits one process, so every write passes here.)
+        Caches of derived answers key on it, so any write makes them stale at once. On
+        the embedded store every write passes through this process; on a server it is the
+        shared generation every write replaces in its own update request, whichever
+        process made it (:mod:`kb.store.sparql_http`).
         """
         return self.store.generation
 
@@ -159,11 +172,14 @@ class KnowledgeBase:
         the default graph is the union of all graphs (or the query's own ``FROM``).
 
         On the on-disk store the query runs in a worker process that is killed at the
-        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped; it
-        waits for a worker in the bounded queue, under the share of the client named by
-        :data:`kb.sparql.workers.QUERY_CLIENT`. On the in-memory store (tests) or with
-        ``query_workers = 0`` it runs in the calling thread, and the time limit is only
-        checked as the answer is written.
+        time limit (:mod:`kb.sparql.workers`), so even an aggregate is really stopped; on
+        a store on a SPARQL server it goes to the engine, whose own time limit stops it.
+        Either way it first waits for one of ``query_workers`` places in the bounded queue
+        (:mod:`kb.sparql.admission`), under the share of the client named by
+        :data:`kb.sparql.admission.QUERY_CLIENT`; its time limit starts once it has its
+        place. On the in-memory store (tests) or with ``query_workers = 0`` it runs in the
+        calling thread without admission, and the time limit is only checked as the
+        answer is written.
 
         Raises
         ------
@@ -187,6 +203,10 @@ class KnowledgeBase:
         limits = {"row_limit": self.settings.query_row_limit,
                   "time_limit": self.settings.query_time_limit,
                   "base_iri": self.settings.base_iri}
+        if isinstance(self.store, SparqlHttpStore) and self._admission is not None:
+            with self._admission.admitted():  # the store's clock starts inside
+                return self.store.answer(text, formats=formats, default_graphs=default_graphs,
+                                         named_graphs=named_graphs, **limits)
         workers = self._worker_pool()
         if workers is None:
             return self.store.answer(text, formats=formats, default_graphs=default_graphs,
@@ -209,8 +229,7 @@ class KnowledgeBase:
                 self._query_workers = QueryWorkerPool(
                     path, self.settings.query_workers,
                     memory_limit_mib=self.settings.query_memory_limit,
-                    queue_size=self.settings.query_queue,
-                    client_share=self.settings.query_client_share)
+                    admission=self._admission)
             return self._query_workers
 
     def close(self) -> None:
@@ -229,6 +248,8 @@ class KnowledgeBase:
                 stop()
         if workers is not None:
             workers.close()
+        if self._admission is not None:
+            self._admission.close()
         self.store.close()
 
 

@@ -87,6 +87,12 @@ def _base_iri(text: str) -> str:
     return text
 
 
+def _store(text: str) -> str:
+    if text != "embedded" and not text.startswith(("http://", "https://")):
+        raise ValueError(f"expected 'embedded' or an http(s) URL of a SPARQL endpoint, got {text!r}")
+    return text
+
+
 def _endpoint_url(text: str) -> str:
     if text and not text.startswith(("http://", "https://")):
         raise ValueError(f"expected an http(s) URL, got {text!r}")
@@ -96,6 +102,13 @@ def _endpoint_url(text: str) -> str:
 SETTINGS: tuple[Setting, ...] = (
     Setting("data", "./roboearth-data",
             "Directory of the on-disk store and its blobs.", str),
+    Setting("store", "embedded",
+            "Where the RDF lives: 'embedded' (the on-disk Oxigraph store under the data "
+            "directory) or the URL of a SPARQL 1.1 query endpoint (Oxigraph server, Virtuoso).",
+            _store),
+    Setting("store_update", "",
+            "URL of the SPARQL 1.1 update endpoint of a remote store (default: the query URL).",
+            _endpoint_url),
     Setting("blobs", "",
             "Where files (OctoMaps, map images) are kept: a folder, or s3://BUCKET/PREFIX "
             "for S3-compatible object storage; empty for blobs/ under the data directory.", str),
@@ -110,8 +123,10 @@ SETTINGS: tuple[Setting, ...] = (
             "Most result rows (or triples) a public SPARQL query may return.", _positive_int),
     Setting("query_workers", 4,
             "Worker processes that run public SPARQL queries on the on-disk store, each "
-            "killed and replaced when a query passes the time limit; 0 runs queries in the "
-            "server's threads, where an aggregate cannot be stopped.", _non_negative_int),
+            "killed and replaced when a query passes the time limit; on a remote store, how "
+            "many public queries one process sends the engine at once; 0 runs queries in the "
+            "server's threads without admission, where an on-disk aggregate cannot be "
+            "stopped.", _non_negative_int),
     Setting("query_memory_limit", 1024,
             "MiB by which one query may grow its worker's resident memory (over what the "
             "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "

@@ -13,6 +13,8 @@ from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
 from kb.sparql.checks import is_update
 from kb.store import OxigraphStore, Rows
+from tests import engines
+from tests.conftest import store_settings
 
 G = "http://example.org/graphs/one"
 S = URIRef("http://example.org/thing")
@@ -33,15 +35,15 @@ def test_on_disk_store_keeps_its_graphs_when_reopened(tmp_path):
     reopened.close()
 
 
-def test_replace_graph_swaps_the_whole_graph():
-    store = OxigraphStore()
+def test_replace_graph_swaps_the_whole_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old")), (S, RDFS.comment, Literal("old too"))])
     store.replace_graph(G, [(S, RDFS.label, Literal("new"))])
     assert labels(store) == ["new"]
 
 
-def test_failure_while_replacing_keeps_the_old_graph():
-    store = OxigraphStore()
+def test_failure_while_replacing_keeps_the_old_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
 
     def triples_that_fail_half_way():
@@ -53,8 +55,8 @@ def test_failure_while_replacing_keeps_the_old_graph():
     assert labels(store) == ["old"]
 
 
-def test_a_failing_update_changes_nothing():
-    store = OxigraphStore()
+def test_a_failing_update_changes_nothing(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
     with pytest.raises(RuntimeError, match="absent> does not exist"):  # pyoxigraph's own error
         # The second operation fails (no such graph), so the first must not stick.
@@ -62,8 +64,8 @@ def test_a_failing_update_changes_nothing():
     assert labels(store) == ["old"]
 
 
-def test_terms_round_trip_through_the_store():
-    store = OxigraphStore()
+def test_terms_round_trip_through_the_store(graph_store):
+    store = graph_store
     triples = [
         (S, RDFS.label, Literal("Küche", lang="de")),
         (S, URIRef("http://example.org/height"), Literal("0.303", datatype=XSD.double)),
@@ -79,8 +81,8 @@ def test_terms_round_trip_through_the_store():
     assert isinstance(objects["http://example.org/part"], BNode)
 
 
-def test_drop_graph_removes_only_that_graph():
-    store = OxigraphStore()
+def test_drop_graph_removes_only_that_graph(graph_store):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
     store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
     store.drop_graph(G)
@@ -92,8 +94,8 @@ HOSTILE = 'x" } ; DROP ALL ; #'
 
 
 @pytest.mark.parametrize("value", [Literal(HOSTILE), HOSTILE])
-def test_a_bound_literal_stays_an_inert_literal(value):
-    store = OxigraphStore()
+def test_a_bound_literal_stays_an_inert_literal(graph_store, value):
+    store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("safe"))])
     rows = store.query("SELECT ?s ?label WHERE { GRAPH ?g { ?s ?p ?label } }", {"label": value})
     assert len(rows) == 0
@@ -104,18 +106,22 @@ def test_a_bound_literal_stays_an_inert_literal(value):
     assert labels(store) == sorted(["safe", HOSTILE])
 
 
-def test_a_hostile_iri_is_refused_not_pasted():
-    store = OxigraphStore()
+def test_a_hostile_iri_is_refused_not_pasted(graph_store):
+    store = graph_store
     with pytest.raises(BadInput) as caught:
         store.query("SELECT * WHERE { ?s ?p ?o }", {"s": URIRef("http://x/> } ; DROP ALL ; #")})
     assert caught.value.code == "bad_iri"
 
 
-@pytest.fixture(params=["in memory", "on disk"])
-def public(request, tmp_path):
-    """A knowledge base whose public queries run in-thread (in memory) or in workers (on disk)."""
-    settings = Settings.load({"data": str(tmp_path / "data"), "query_row_limit": 20}, environ={})
+@pytest.fixture(params=["in memory", "on disk", "oxigraph-server", "virtuoso"])
+def public(request, tmp_path, engine_servers):
+    """A knowledge base whose public queries run in-thread (in memory), in workers (on
+    disk) or on a SPARQL server."""
+    kind = "embedded" if request.param in ("in memory", "on disk") else request.param
+    settings = store_settings(kind, engine_servers, tmp_path / "data", query_row_limit=20)
     knowledge_base = KnowledgeBase(settings, in_memory=request.param == "in memory")
+    if kind != "embedded":
+        engines.clear(knowledge_base.store)
     yield knowledge_base
     knowledge_base.close()
 
@@ -146,24 +152,58 @@ def test_an_update_no_parser_reads_as_one_still_cannot_write(public):
     assert labels(public.store) == ["kept"]
 
 
+@pytest.mark.parametrize("text", [
+    "SELECT * WHERE { SERVICE <http://127.0.0.1:9/> { ?s ?p ?o } }",
+    "SELECT * WHERE { OPTIONAL { \\u0053ERVICE <http://127.0.0.1:9/> { ?s ?p ?o } } }",
+    "PREFIX ep: <http://127.0.0.1:9/>\nASK { FILTER EXISTS { SeRvIcE SILENT ep:x { ?s ?p ?o } } }",
+])
+def test_every_store_refuses_service_on_the_parse_tree(public, text):
+    with pytest.raises(BadInput) as caught:
+        public.public_query(text)
+    assert caught.value.code == "service_refused"
+
+
+def test_every_store_reads_a_query_s_own_dataset(public):
+    public.store.replace_graph(G, [(S, RDFS.label, Literal("in g"))])
+    public.store.replace_graph(G + "2", [(S, RDFS.label, Literal("in g2"))])
+    rows = public.public_query(f"SELECT ?o FROM <{G}2> WHERE {{ ?s <{RDFS.label}> ?o }}")
+    assert [str(row["o"]) for row in rows] == ["in g2"]
+    triples = public.public_query(f"CONSTRUCT {{ ?s ?p ?o }} WHERE {{ GRAPH <{G}> {{ ?s ?p ?o }} }}")
+    assert [str(o) for _, _, o in triples] == ["in g"]
+
+
+@pytest.mark.parametrize("text", [
+    'SELECT * WHERE { ?s ?p ?o FILTER(<bif:contains>(?o, "x")) }',
+    'SELECT * WHERE { ?s ?p ?o FILTER(<b\\u0069f:contains>(?o, "x")) }',
+    'PREFIX f: <SQL:>\nSELECT * WHERE { ?s ?p ?o FILTER(f:x(?o)) }',
+])
+def test_virtuoso_s_own_functions_are_refused_on_the_parse_tree(public, text):
+    if public.store.__class__.__name__ != "SparqlHttpStore" or public.store.engine != "virtuoso":
+        pytest.skip("Virtuoso's bif: and sql: functions exist on Virtuoso only")
+    with pytest.raises(BadInput) as caught:
+        public.public_query(text)
+    assert caught.value.code == "builtin_refused"
+
+
 def test_the_read_only_entry_point_enforces_the_row_limit(public):
     public.store.replace_graph(G, [(URIRef(f"http://example.org/s{i}"), RDFS.label, Literal(str(i)))
                                    for i in range(20)])
-    rows = public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
+    # rdfs:label only: a server's union default graph also holds the shared generation.
+    rows = public.public_query(f"SELECT ?s WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert isinstance(rows, Rows) and len(rows) == 20
     public.store.add_to_graph(G, [(S, RDFS.label, Literal("one too many"))])
     with pytest.raises(BadInput) as caught:
-        public.public_query("SELECT ?s WHERE { ?s ?p ?o }")
+        public.public_query(f"SELECT ?s WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert caught.value.code == "too_many_rows"
 
 
 def test_the_default_graph_is_the_union_of_all_graphs(public):
     public.store.replace_graph(G, [(S, RDFS.label, Literal("a"))])
     public.store.replace_graph(G + "2", [(S, RDFS.label, Literal("b"))])
-    rows = public.public_query("SELECT ?o WHERE { ?s ?p ?o }")
+    rows = public.public_query(f"SELECT ?o WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert sorted(str(row["o"]) for row in rows) == ["a", "b"]
     assert public.public_query("ASK { ?s ?p 'a' }") is True
-    triples = public.public_query("CONSTRUCT WHERE { ?s ?p ?o }")
+    triples = public.public_query(f"CONSTRUCT WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert sorted(str(o) for _, _, o in triples) == ["a", "b"]
 
 
@@ -174,14 +214,120 @@ def test_a_syntax_error_names_the_problem(public):
     assert "error" in caught.value.message.lower()
 
 
-def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_nodes():
-    store = OxigraphStore()
+def test_replace_graphs_swaps_several_graphs_at_once_and_keeps_shared_blank_nodes(graph_store, store_kind):
+    store = graph_store
+    if store_kind == "virtuoso":
+        pytest.xfail("Virtuoso: a blank node shared by two graphs of one write becomes two "
+                     "(kb/store/sparql_http.py's table)")
     shared = BNode("box")
     store.replace_graphs({G: [(S, RDFS.seeAlso, shared)], G + "2": [(shared, RDFS.label, Literal("box"))]})
     rows = store.query("SELECT ?label WHERE { GRAPH ?a { ?s ?p ?box } GRAPH ?b { ?box ?q ?label } }")
     assert [str(row["label"]) for row in rows] == ["box"]
     store.replace_graphs({G: [], G + "2": [(S, RDFS.label, Literal("new"))]})
     assert store.graph_names() == [G + "2"]
+
+
+def test_substitution_for_a_server_binds_terms_not_text():
+    from kb.sparql.named import substituted
+
+    text = ('SELECT ?g (COUNT(?s) AS ?n) WHERE { GRAPH ?g { ?s ?p "?g" } # ?g\n } GROUP BY ?g')
+    assert substituted(text, {"g": "<http://x/g>"}) == (
+        'SELECT (<http://x/g> AS ?g) (COUNT(?s) AS ?n) WHERE { GRAPH <http://x/g> { ?s ?p "?g" } # ?g\n } '
+        'GROUP BY (<http://x/g>)')
+    assert substituted("SELECT ?a WHERE { ?a ?p ?o } ORDER BY ?a DESC(?a) LIMIT 2", {"a": "<x:a>"}) == (
+        "SELECT (<x:a> AS ?a) WHERE { <x:a> ?p ?o } ORDER BY (<x:a>) DESC(<x:a>) LIMIT 2")
+    with pytest.raises(ValueError):
+        substituted("SELECT * WHERE { ?g ?p ?o }", {"g": "<http://x/g>"})
+    with pytest.raises(ValueError):
+        substituted("SELECT (1 AS ?g) WHERE { }", {"g": "<http://x/g>"})
+
+
+#: Values for the parameters the service's own requests leave unbound in this test.
+_FALLBACK_VALUES = {"kind": [Literal("navigation"), Literal("localization")], "maxHeight": [Literal(2.0)],
+                    "minLayer": [Literal(0)], "maxLayer": [Literal(40)], "threshold": [Literal(0.5)],
+                    "roomNumber": [Literal("3001")], "state": [Literal("pending"), Literal("done")],
+                    "after": [Literal("")], "before": [Literal("~")],
+                    "subscription": [URIRef("http://localhost:5000/kb/subscriptions/none")]}
+
+
+def test_substitution_by_text_answers_as_oxigraph_substitutions_for_every_named_query(knowledge_base):
+    """Every file in queries/, with its parameters bound to values the service really
+    binds (recorded while it serves the demo's map request), answers the same through
+    :func:`kb.sparql.named.substituted` (the remote store's binding) as through
+    Oxigraph's own substitutions."""
+    from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
+    from kb.service.requests import MapRequest, map_service
+    from kb.sparql.named import substituted
+    from kb.store.oxigraph import binding_text
+
+    store = knowledge_base.store
+    seen: dict[str, list] = {}
+    original = store.query
+
+    def recording(text, bindings=None, **options):
+        for name, value in (bindings or {}).items():
+            if value not in seen.setdefault(name, []):
+                seen[name].append(value)
+        return original(text, bindings, **options)
+
+    store.query = recording
+    seed_demo(knowledge_base)
+    map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
+    store.query = original
+    for query in knowledge_base.queries.values():  # the lists: their answers are values too
+        if not query.parameters and "SELECT" in query.text:
+            for row in store.query(query.text):
+                for name, value in row.items():
+                    if value not in seen.setdefault(name, []):
+                        seen[name].append(value)
+    seen.setdefault("resource", seen.get("environment", []) + seen.get("map", []))
+
+    def answers(result):
+        if isinstance(result, Rows):
+            return sorted(sorted((name, str(term)) for name, term in row.items()) for row in result)
+        return sorted(map(str, result))
+
+    compared = answered = 0
+    for query in knowledge_base.queries.values():
+        values = {name: (seen.get(name) or _FALLBACK_VALUES.get(name) or [])[:3] for name in query.parameters}
+        assert all(values.values()), f"{query.name}: no value to bind for {values}"
+        # Each value of each parameter once, the others at their first value.
+        cases = [{name: options[0] for name, options in values.items()}]
+        cases += [{**cases[0], name: value} for name, options in values.items() for value in options[1:]]
+        for bindings in cases:
+            expected = answers(store.query(query.text, bindings))
+            text = substituted(query.text, {name: binding_text(value) for name, value in bindings.items()})
+            assert answers(store.query(text)) == expected, (query.name, bindings, text)
+            compared += 1
+            answered += bool(expected)
+    assert compared >= len(knowledge_base.queries)
+    assert answered >= len(knowledge_base.queries) // 2, "too few named queries answer anything here"
+
+
+@pytest.mark.parametrize("kind", ["oxigraph-server", "virtuoso"])
+def test_a_runaway_query_on_a_server_ends_at_the_service_deadline(kind, engine_servers, tmp_path):
+    import time
+
+    from kb.errors import QueryTimeout
+
+    hundred = " ".join(str(n) for n in range(100))
+    # Data-free for Oxigraph (a VALUES cross product of 10^10 rows); on Virtuoso a join over
+    # its own schema graph (2,500 triples cubed), since there the service parses a public
+    # query on an empty store first, where a data-free runaway would run (the table in
+    # kb/store/sparql_http.py).
+    endless = ("SELECT (COUNT(*) AS ?c) WHERE { " + " ".join(f"VALUES ?{v} {{ {hundred} }}" for v in "vwxyz")
+               + " }" if kind == "oxigraph-server"
+               else "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?q ?r . ?c ?x ?y }")
+    settings = store_settings(kind, engine_servers, tmp_path / "data", query_time_limit=1.0)
+    knowledge_base = KnowledgeBase(settings)
+    try:
+        started = time.monotonic()
+        with pytest.raises(QueryTimeout):
+            knowledge_base.public_query(endless)
+        assert time.monotonic() - started < 3
+        assert knowledge_base.public_query("ASK { }") is True
+    finally:
+        knowledge_base.close()
 
 
 def test_no_result_iterator_outlives_its_thread_in_a_traceback(tmp_path):

@@ -32,7 +32,7 @@ from functools import lru_cache
 
 from kb.errors import BadInput
 
-__all__ = ["QueryShape", "check_public_query", "is_update", "refuse_update"]
+__all__ = ["QueryShape", "check_public_query", "is_update", "names_an_iri_in", "refuse_update"]
 
 _CODE_POINT_ESCAPE = re.compile(r"\\u([0-9A-Fa-f]{4})|\\U([0-9A-Fa-f]{8})")
 #: Lower-case words whose absence (after escapes and case folding) proves there is nothing
@@ -166,21 +166,54 @@ def _verdict(text: str) -> QueryShape | BadInput:
     return QueryShape(states_its_dataset="DatasetClause" in names)
 
 
+def names_an_iri_in(text: str, schemes: tuple[str, ...]) -> bool:
+    """True if the parsed ``text`` names an IRI in one of ``schemes`` (lower case, with the
+    colon: ``("bif:", "sql:")``): an IRI, a prefix declared as one, or a prefixed name whose
+    prefix is one (an engine's predefined prefixes). Always parsed (escapes expanded, case
+    folded); a text rdflib cannot parse names one, as far as this check knows.
+
+    For the engines whose query endpoint calls their own functions by IRI (Virtuoso's
+    ``bif:``): the remote store's public queries there pay the parse.
+    """
+    from rdflib import URIRef
+    from rdflib.plugins.sparql import parser
+    from rdflib.plugins.sparql.parserutils import CompValue
+
+    with _PARSING:
+        try:
+            parsed = parser.parseQuery(text)
+        except Exception:  # pyparsing's ParseException, RecursionError, a bad escape ...
+            return True
+    prefixes = tuple(scheme.removesuffix(":") for scheme in schemes)
+    for node in _nodes(parsed):
+        if isinstance(node, URIRef) and str(node).strip().casefold().startswith(schemes):
+            return True
+        if isinstance(node, CompValue) and node.name in ("pname", "PrefixDecl"):
+            if str(node.get("prefix") or "").casefold() in prefixes:
+                return True
+    return False
+
+
 def _pattern_names(parsed) -> set[str]:
     """The names of every node of rdflib's parse tree (``ServiceGraphPattern``,
     ``DatasetClause``, ``SubSelect`` ...), however deep."""
+    from rdflib.plugins.sparql.parserutils import CompValue
+
+    return {node.name for node in _nodes(parsed) if isinstance(node, CompValue)}
+
+
+def _nodes(parsed):
+    """Every node of rdflib's parse tree, however deep (its leaves included)."""
     from pyparsing import ParseResults
     from rdflib.plugins.sparql.parserutils import CompValue
 
-    names: set[str] = set()
     pending = [parsed]
     while pending:
         node = pending.pop()
+        yield node
         if isinstance(node, CompValue):
-            names.add(node.name)
             pending.extend(node.values())
         elif isinstance(node, (ParseResults, list, tuple)):
             pending.extend(node)
         elif isinstance(node, dict):
             pending.extend(node.values())
-    return names

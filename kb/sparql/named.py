@@ -8,6 +8,7 @@ line per variable the caller binds. Values are bound with the store's substituti
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 
@@ -59,3 +60,70 @@ def load_named_queries() -> dict[str, NamedQuery]:
             name = entry.name[: -len(".rq")]
             found[name] = parse_named_query(name, entry.read_text(encoding="utf-8"))
     return found
+
+
+# -- binding by text, for a store on a server ---------------------------------------------
+#
+# A SPARQL server takes no substitutions, so the remote store writes the bound terms into
+# the text. Only ever into the service's own query text (the files in queries/ and the
+# service's fixed queries, never a caller's), and tested on every file in queries/
+# (tests/test_store.py): what follows is a scanner for that text, not a SPARQL parser.
+
+# IRIs, strings and comments: where a ``?name`` is not a variable (masked, offsets kept).
+_NOT_SYNTAX = re.compile(
+    r"<[^<>\"{}|^`\\\s]*>"
+    r"|\\."
+    r"|'''(?:[^\\]|\\.)*?'''"
+    r'|"""(?:[^\\]|\\.)*?"""'
+    r"|'(?:[^'\\\n]|\\.)*'"
+    r'|"(?:[^"\\\n]|\\.)*"'
+    r"|#[^\n]*", re.DOTALL)
+_VARIABLE = re.compile(r"[?$]([A-Za-z_][A-Za-z0-9_]*)")
+_SELECT = re.compile(r"\bSELECT\b", re.IGNORECASE)
+_WHERE_GROUP = re.compile(r"\bWHERE\s*\{", re.IGNORECASE)
+_CONDITIONS = re.compile(r"\b(?:GROUP|ORDER)\s+BY\b(.*?)(?=\b(GROUP|HAVING|ORDER|LIMIT|OFFSET|VALUES)\b|$)",
+                         re.IGNORECASE | re.DOTALL)
+_AS_BEFORE = re.compile(r"\bAS\s*$", re.IGNORECASE)
+
+
+def substituted(text: str, terms: Mapping[str, str]) -> str:
+    """The service's own query ``text`` with each variable named in ``terms`` replaced by
+    its term (SPARQL text), the way Oxigraph's substitutions bind a variable before
+    evaluation: in the ``SELECT`` projection a bare ``?name`` becomes ``(TERM AS ?name)``,
+    so answers still bind it, and in ``GROUP BY`` or ``ORDER BY`` it becomes ``(TERM)`` (a
+    constant condition; a bare term is not one). Never for a caller's text.
+
+    Raises
+    ------
+    ValueError
+        A bound variable is the target of an ``AS`` or the query projects ``*`` (the
+        service's queries never do).
+    """
+    masked = _NOT_SYNTAX.sub(lambda match: " " * len(match.group(0)), text)
+    select = _SELECT.search(masked)
+    where = _WHERE_GROUP.search(masked)
+    projection = (select.end(), where.end() if where else len(masked)) if select else (0, 0)
+    if select and masked[projection[0]:projection[1]].strip().split()[:1] in (["*"], ["DISTINCT", "*"]):
+        raise ValueError("a query that projects * cannot be given bindings")
+    conditions = [match.span(1) for match in _CONDITIONS.finditer(masked)]
+    pieces, last, depth = [], 0, 0
+    for position, character in enumerate(masked):
+        if character == "(":
+            depth += 1
+        elif character == ")":
+            depth -= 1
+        elif character in "?$":
+            match = _VARIABLE.match(masked, position)
+            if match is None or match.group(1) not in terms or (position and masked[position - 1].isalnum()):
+                continue
+            term = terms[match.group(1)]
+            if _AS_BEFORE.search(masked[:position]):
+                raise ValueError(f"the bound variable ?{match.group(1)} is the target of AS")
+            in_projection = projection[0] <= position < projection[1] and depth == 0
+            in_conditions = depth == 0 and any(start <= position < end for start, end in conditions)
+            pieces.append(text[last:position])
+            pieces.append(f"({term} AS ?{match.group(1)})" if in_projection
+                          else f"({term})" if in_conditions else term)
+            last = match.end()
+    pieces.append(text[last:])
+    return "".join(pieces)

@@ -1,0 +1,519 @@
+""":class:`~kb.store.base.GraphStore` over the SPARQL 1.1 Protocol: a store on a server.
+
+``ROBOEARTH_STORE`` names the engine's query endpoint and ``ROBOEARTH_STORE_UPDATE`` its
+update endpoint. Connections are kept alive in a small pool of the standard library's
+``http.client`` connections (:class:`_Connections`): measured on a short SELECT against
+Oxigraph server, a request costs 0.24 ms that way against 0.77 ms through urllib3's pool
+(1.4 ms when urllib3 streams), and the per-request cost is what limits the service's
+throughput. Public answers are read from the socket in chunks, counted and cut off at the
+row limit or the deadline while the engine is still sending them.
+
+Every write the service makes is one update request, so one transaction of the engine:
+the drops and inserts of a replaced graph, and the new *shared generation*, a triple in
+the graph :data:`SERVICE_GRAPH` that every write replaces with a fresh random number in
+the same request. Every process reads it before it trusts what it keeps (answers, for
+example), so a write through any process makes every other process's copies stale at
+once; the number is random, so two writers never make the same one.
+
+Where the engines differ (this is the one place that says so):
+
+===================  ==============================  =====================================
+                     Oxigraph server (0.5)           Virtuoso 7.2 (Debian)
+===================  ==============================  =====================================
+union default graph  per query: ``union-default-     always: a query without a dataset
+                     graph`` parameter, sent when    reads every graph, Virtuoso's own
+                     the service wants the union     ``virtrdf#`` graph (its schema)
+                                                     included; hidden from
+                                                     :meth:`graph_names` and export
+blank nodes          ``INSERT DATA`` keeps labels    no blank node in ``INSERT DATA`` and no
+                     within one request, across      template of several graphs: one
+                     graphs; answers give stable     ``INSERT {…} WHERE {}`` per graph, so a
+                     internal ids                    blank node shared by two graphs of one
+                                                     write becomes two; ids ``nodeID://b…``
+literals             kept as written                 ``xsd:dateTime`` rewritten to ``Z``
+                                                     (same value, other lexical form)
+one update request   one transaction (repeatable     one commit at the end of the request;
+                     read: readers never see half)   a request that fails half-way may
+                                                     leave its first operations applied
+query time limit     ``--timeout-s`` of the server   ``MaxQueryExecutionTime`` in
+                     (the query is stopped)          ``virtuoso.ini`` (the engine may
+                                                     answer partially: the service's own
+                                                     deadline is the socket timeout)
+result formats       standard TSV, JSON, N-Triples   JSON with ``typed-literal``, ASK as a
+                                                     row ``__ASK_RETVAL``; TSV not
+                                                     standard, so answers come as JSON
+size of one write    any                             the SPARQL compiler runs out of memory
+                                                     (SP030) on a template of ~9,000
+                                                     triples, and split in templates of
+                                                     1,000 the request times out (SR171,
+                                                     145 s): a KnowRob PR2 cannot be
+                                                     registered
+update endpoint      ``/update`` only takes updates  ``/sparql`` runs updates sent as a
+                     (``/query`` refuses them)       query, and the service writes there as
+                                                     the same user: a public query is first
+                                                     parsed by Oxigraph on an empty store,
+                                                     which evaluates an ASK or an aggregate
+                                                     (a data-free runaway such as a VALUES
+                                                     cross product then costs the service
+                                                     process, unbounded)
+===================  ==============================  =====================================
+
+The engine is told by the ``Server`` header of its first answer.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import secrets
+import socket
+import threading
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from urllib.parse import urlencode, urlsplit
+
+from rdflib import BNode, Literal, URIRef
+
+from kb.errors import BadInput, QueryTimeout, RoboEarthError, StoreUnavailable
+from kb.sparql.checks import check_public_query, is_update, names_an_iri_in, refuse_update
+from kb.sparql.named import substituted
+from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
+from kb.store.base import Binding, QueryResult, Rows, Term, Triple
+from kb.store.oxigraph import binding_text, convert_answer, ntriples_text, parse_rdf, query_kind
+
+#: The graph of the service's own state: the shared generation. Not knowledge: it is left
+#: out of :meth:`SparqlHttpStore.graph_names` and of exports.
+SERVICE_GRAPH = "urn:roboearth:service"
+_GENERATION = f"<{SERVICE_GRAPH}> <urn:roboearth:generation>"
+#: A graph that never holds anything: the default graph of a query given named graphs only.
+_EMPTY_GRAPH = "urn:roboearth:empty"
+#: Graphs an engine keeps for itself, hidden from the graph list.
+_ENGINE_GRAPHS = {"virtuoso": {"http://www.openlinksw.com/schemas/virtrdf#"}}
+#: Virtuoso's built-in functions, callable from SPARQL by IRI: not for public queries.
+_ENGINE_FUNCTIONS = ("bif:", "sql:")
+#: What answers are asked in, by kind; Oxigraph server picks by the query's form from one
+#: Accept header (its parser decides, not ours). Virtuoso answers a CONSTRUCT in JSON when
+#: JSON is acceptable at all, so there the form is read first (Oxigraph's parser).
+_ACCEPT_ROWS = {GRAPH: "application/n-triples", SOLUTIONS: "application/sparql-results+json"}
+_ACCEPT_LINES = {GRAPH: "application/n-triples", SOLUTIONS: "text/tab-separated-values"}
+_XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
+_CHUNK = 64 * 1024
+
+
+class SparqlHttpStore:
+    """:class:`GraphStore` on a SPARQL 1.1 server (Oxigraph server, Virtuoso).
+
+    Parameters
+    ----------
+    query_url, update_url:
+        The engine's query and update endpoints (``update_url`` defaults to ``query_url``).
+    timeout:
+        Seconds any one request may take (public queries use their own time limit).
+    connections:
+        Most idle connections kept open per endpoint (a thread that finds none idle opens
+        one; connections past this number are closed once their answer is read).
+    """
+
+    def __init__(self, query_url: str, update_url: str | None = None, *, timeout: float = 60.0,
+                 connections: int = 16) -> None:
+        if not query_url.startswith(("http://", "https://")):
+            raise BadInput(f"the store's query endpoint must be an http(s) URL, got {query_url!r}",
+                           code="bad_setting")
+        self.query_url = query_url
+        self.update_url = update_url or query_url
+        self.path = None  # not on this machine's disk: no query workers read it
+        self._timeout = timeout
+        self._pools = {url: _Connections(url, connections) for url in {self.query_url, self.update_url}}
+        self._engine: str | None = None
+        self._engine_lock = threading.Lock()
+
+    # -- the engine ---------------------------------------------------------------------
+
+    @property
+    def engine(self) -> str:
+        """``oxigraph``, ``virtuoso`` or ``sparql`` (any other), from the ``Server`` header."""
+        if self._engine is None:
+            with self._engine_lock:
+                if self._engine is None:
+                    response = self._send(self.query_url, {"query": "ASK {}"}, "application/sparql-results+json")
+                    server = (response.getheader("Server") or "").lower()
+                    _read_all(response)
+                    self._engine = next((name for name in ("oxigraph", "virtuoso") if name in server), "sparql")
+        return self._engine
+
+    @property
+    def generation(self) -> int:
+        """The shared generation: a random number every write through any process replaces."""
+        rows = self._select(f"SELECT ?generation WHERE {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} ?generation }} }}",
+                            union=False)
+        values = [int(row["generation"]) for row in rows if "generation" in row]
+        return values[0] if len(values) == 1 else 0
+
+    # -- writes: each one update request ------------------------------------------------
+
+    def add_to_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        self._write([], {graph: list(triples)})
+
+    def replace_graph(self, graph: str, triples: Iterable[Triple]) -> None:
+        self.replace_graphs({graph: triples})
+
+    def replace_graphs(self, graphs: Mapping[str, Iterable[Triple]]) -> None:
+        # Serialised before anything is sent: a failure while reading the triples changes nothing.
+        graphs = {graph: list(triples) for graph, triples in graphs.items()}
+        if graphs:
+            self._write([f"DROP SILENT GRAPH {binding_text(URIRef(graph))}" for graph in graphs], graphs)
+
+    def drop_graph(self, graph: str) -> None:
+        self._write([f"DROP SILENT GRAPH {binding_text(URIRef(graph))}"], {})
+
+    def update(self, text: str) -> None:
+        self._post_update(text.rstrip().rstrip(";") + " ;\n" + self._new_generation())
+
+    def _write(self, operations: list[str], inserts: Mapping[str, list[Triple]]) -> None:
+        if self.engine == "virtuoso":
+            # Virtuoso takes no blank node in INSERT DATA, fails on a template of several
+            # graphs and refuses one label in two templates: one template per graph, its
+            # blank nodes relabelled apart (a blank node is then one per graph).
+            operations = operations + [
+                f"INSERT {{\nGRAPH {binding_text(URIRef(graph))} {{\n{ntriples_text(_apart(triples, index))}}}\n}} WHERE {{}}"
+                for index, (graph, triples) in enumerate(inserts.items()) if triples]
+            self._post_update(" ;\n".join(operations + [self._new_generation()]))
+            return
+        blocks = [f"GRAPH {binding_text(URIRef(graph))} {{\n{ntriples_text(triples)}}}\n"
+                  for graph, triples in inserts.items() if triples]
+        if blocks:
+            # One block, so a blank node shared by two graphs stays one node.
+            operations = operations + ["INSERT DATA {\n" + "".join(blocks) + "}"]
+        self._post_update(" ;\n".join(operations + [self._new_generation()]))
+
+    @staticmethod
+    def _new_generation() -> str:
+        return (f"DELETE WHERE {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} ?old }} }} ;\n"
+                f"INSERT DATA {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} {secrets.randbits(62) + 1} }} }}")
+
+    def _post_update(self, text: str) -> None:
+        _read_all(self._send(self.update_url, {"update": text}, "*/*"))
+
+    # -- reads ----------------------------------------------------------------------------
+
+    def query(self, text: str, bindings: Mapping[str, Binding] | None = None, *,
+              union_default_graph: bool = True,
+              default_graphs: Sequence[str] | None = None,
+              named_graphs: Sequence[str] | None = None) -> QueryResult:
+        """Run a query with ``bindings`` substituted for its variables, as Oxigraph's
+        substitutions do (:func:`kb.sparql.checks.substituted`: each value is written by
+        Oxigraph's term writer, so it stays a term). A ``VALUES`` row would mean the same,
+        but Oxigraph server joins it after an ``OPTIONAL``: 0.8 s instead of a few ms for
+        one environment among 10,000."""
+        if bindings:
+            text = substituted(text, {name: binding_text(value) for name, value in bindings.items()})
+        fields = self._dataset(union_default_graph, default_graphs, named_graphs)
+        response = self._send(self.query_url, {"query": text, **fields}, self._accept(text, _ACCEPT_ROWS))
+        body = _read_all(response)
+        if _media_type(response) == "application/n-triples":
+            return parse_rdf(body, "ntriples")
+        return _solutions_from_json(body)
+
+    def _select(self, text: str, *, union: bool) -> Rows:
+        result = self.query(text, union_default_graph=union)
+        assert isinstance(result, Rows)
+        return result
+
+    def answer(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
+               default_graphs: Sequence[str] | None = None,
+               named_graphs: Sequence[str] | None = None, base_iri: str | None = None) -> Answer:
+        """Run a public, read-only query on the engine and serialise its answer.
+
+        The same checks and errors as :meth:`kb.store.oxigraph.OxigraphStore.answer`. The
+        answer is read as the engine sends it, and the request abandoned (its connection
+        closed) at ``row_limit`` rows or at ``time_limit`` seconds, whichever comes first;
+        the engine's own time limit stops its work.
+        """
+        shape = check_public_query(text)
+        if self.engine == "virtuoso":
+            # Virtuoso's query endpoint runs an update sent as a query: the text must parse
+            # as one SPARQL query (Oxigraph's parser, on an empty store: query_kind) and may
+            # not call Virtuoso's own functions. (Oxigraph server's query endpoint parses
+            # queries only, so there the engine's refusal is the check.)
+            unknown_function = None
+            try:
+                query_kind(text, base_iri)
+            except BadInput as error:
+                if error.code == "sparql_syntax" and is_update(text):
+                    raise refuse_update() from None
+                if error.code != "query_failed":
+                    raise
+                unknown_function = error  # Oxigraph knows no bif: function either
+            if names_an_iri_in(text, _ENGINE_FUNCTIONS):
+                raise BadInput("the engine's own functions (bif:, sql:) are not allowed here",
+                               code="builtin_refused")
+            if unknown_function is not None:
+                raise unknown_function
+        if named_graphs is not None and default_graphs is None:
+            default_graphs = [_EMPTY_GRAPH]  # Protocol 2.1.4: named graphs only, empty default
+        union = default_graphs is None and not shape.states_its_dataset
+        fields = self._dataset(union, default_graphs, named_graphs)
+        if base_iri is not None and self.engine == "oxigraph":
+            text = f"BASE <{base_iri}>\n{text}"
+        deadline = time.monotonic() + time_limit
+        # Line formats, so that rows are counted as they arrive (Virtuoso's TSV is not
+        # standard: it answers solutions as JSON, counted after reading).
+        accept = self._accept(text, _ACCEPT_ROWS if self.engine == "virtuoso" else _ACCEPT_LINES, base_iri)
+        try:
+            response = self._send(self.query_url, {"query": text, **fields}, accept, timeout=time_limit)
+        except _EngineTimeout:
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except BadInput as error:
+            if error.code == "sparql_syntax" and is_update(text):
+                raise refuse_update() from None
+            raise
+        media_type = _media_type(response)
+        kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
+        name = formats.get(kind)
+        if name is None:
+            response.discard()
+            raise not_acceptable_for(kind)
+        # The first TSV line is the header; N-Triples has none.
+        # JSON is counted once decoded (its lines are not rows).
+        max_lines = (row_limit + (media_type == "text/tab-separated-values")
+                     if media_type != "application/sparql-results+json" else None)
+        try:
+            body = _read_limited(response, max_lines, deadline)
+        except _TooManyLines:
+            raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                           code="too_many_rows") from None
+        if media_type == "application/sparql-results+json":
+            rows = _solutions_from_json(body)
+            if isinstance(rows, bool):
+                return convert_answer(None, SOLUTIONS, name, boolean=rows)
+            if len(rows) > row_limit:
+                raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
+                               code="too_many_rows")
+            return convert_answer(_rows_as_tsv(rows), SOLUTIONS, name)
+        if media_type == "text/tab-separated-values":
+            if body.strip() in (b"true", b"false"):  # ASK in TSV: one word, no header
+                return convert_answer(None, SOLUTIONS, name, boolean=body.strip() == b"true")
+            return convert_answer(body, SOLUTIONS, name)
+        return convert_answer(body, GRAPH, name)
+
+    def graph_names(self) -> list[str]:
+        hidden = _ENGINE_GRAPHS.get(self.engine, set()) | {SERVICE_GRAPH}
+        rows = self._select("SELECT DISTINCT ?g WHERE { GRAPH ?g { ?s ?p ?o } }", union=False)
+        return [str(row["g"]) for row in rows if isinstance(row.get("g"), URIRef) and str(row["g"]) not in hidden]
+
+    def close(self) -> None:
+        for pool in self._pools.values():
+            pool.clear()
+
+    # -- the protocol -------------------------------------------------------------------------
+
+    def _accept(self, text: str, by_kind: Mapping[str, str], base_iri: str | None = None) -> str:
+        """The Accept header for ``text``: both kinds for Oxigraph server (it answers by
+        the form its parser reads), the one of its form elsewhere (:func:`query_kind`)."""
+        if self.engine == "oxigraph":
+            return f"{by_kind[SOLUTIONS]}, {by_kind[GRAPH]}"
+        return by_kind[query_kind(text, base_iri)]
+
+    def _dataset(self, union: bool, default_graphs, named_graphs) -> dict:
+        fields: dict = {}
+        if default_graphs is not None:
+            fields["default-graph-uri"] = [str(g) for g in default_graphs]
+        elif union and self.engine == "oxigraph":
+            fields["union-default-graph"] = ""
+        # (Virtuoso has no separate default graph: without a dataset it reads the union.)
+        if named_graphs is not None:
+            fields["named-graph-uri"] = [str(g) for g in named_graphs]
+        return fields
+
+    def _send(self, url: str, fields: dict, accept: str, *, timeout: float | None = None) -> _Response:
+        body = urlencode(fields, doseq=True).encode("utf-8")
+        try:
+            response = self._pools[url].post(body, accept, self._timeout if timeout is None else timeout)
+        except socket.timeout:
+            raise _EngineTimeout(f"the store at {url} did not answer in time") from None
+        except (OSError, http.client.HTTPException) as error:
+            raise StoreUnavailable(f"the store at {url} cannot be reached: {error}") from None
+        if response.status >= 400:
+            message = _read_all(response)[:400].decode("utf-8", "replace").strip()
+            if response.status in (400, 406, 415) or "syntax" in message.lower() or "SP030" in message:
+                raise BadInput(f"the store refused the request: {message}", code="sparql_syntax")
+            if response.status in (408, 503, 504) or "timeout" in message.lower():
+                raise QueryTimeout("the query ran past the time limit and was stopped")
+            raise RoboEarthError(f"the store at {url} failed ({response.status}): {message}",
+                                 code="store_failed")
+        return response
+
+
+class _Response(http.client.HTTPResponse):
+    """An answer that gives its connection back to the pool once read to the end."""
+
+    pool: _Connections
+    connection: http.client.HTTPConnection
+
+    def release(self) -> None:
+        """Back to the pool if the answer was read whole and the engine keeps the connection."""
+        if self.isclosed() and not self.will_close:
+            self.pool.give_back(self.connection)
+        else:
+            self.discard()
+
+    def discard(self) -> None:
+        """Close the connection (an answer abandoned half-read is never reused)."""
+        self.close()
+        self.connection.close()
+
+
+class _Connections:
+    """Keep-alive ``http.client`` connections to one endpoint, shared by threads.
+
+    A connection is used by one request at a time: taken from the idle list (the most
+    recently used first, whose socket is warm) or made, and given back once its answer was
+    read. A request that fails on a reused connection before any answer came (the engine
+    closed it while idle) is sent once more on a new one; every write the store sends is
+    one idempotent request (drops, inserts, a new random generation), so a repeat is safe.
+    """
+
+    def __init__(self, url: str, size: int) -> None:
+        parts = urlsplit(url)
+        self._https = parts.scheme == "https"
+        self._host, self._port = parts.hostname, parts.port
+        self._path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+        self._size = size
+        self._idle: list[http.client.HTTPConnection] = []
+        self._lock = threading.Lock()
+
+    def post(self, body: bytes, accept: str, timeout: float) -> _Response:
+        headers = {"Content-Type": "application/x-www-form-urlencoded", "Accept": accept}
+        with self._lock:
+            connection = self._idle.pop() if self._idle else None
+        for fresh in ((False, True) if connection is not None else (True,)):
+            if fresh:
+                factory = http.client.HTTPSConnection if self._https else http.client.HTTPConnection
+                connection = factory(self._host, self._port, timeout=timeout)
+            elif connection.sock is not None:
+                connection.sock.settimeout(timeout)
+            connection.response_class = _Response
+            try:
+                connection.request("POST", self._path, body, headers)
+                response = connection.getresponse()
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError):
+                connection.close()
+                if fresh:
+                    raise
+                continue
+            except BaseException:
+                connection.close()
+                raise
+            response.pool, response.connection = self, connection
+            return response
+        raise AssertionError("unreachable")
+
+    def give_back(self, connection: http.client.HTTPConnection) -> None:
+        with self._lock:
+            if len(self._idle) < self._size:
+                self._idle.append(connection)
+                return
+        connection.close()
+
+    def clear(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for connection in idle:
+            connection.close()
+
+
+class _EngineTimeout(RoboEarthError):
+    """The engine did not answer within the request's timeout."""
+
+    status = 503
+    code = "store_timeout"
+
+
+class _TooManyLines(Exception):
+    pass
+
+
+def _apart(triples: list[Triple], index: int) -> list[Triple]:
+    """``triples`` with every blank node label suffixed by the graph's ``index``."""
+    def relabel(term):
+        return BNode(f"{term}g{index}") if isinstance(term, BNode) else term
+    return [(relabel(s), p, relabel(o)) for s, p, o in triples]
+
+
+def _media_type(response: _Response) -> str:
+    return (response.getheader("Content-Type") or "").split(";")[0].strip().lower()
+
+
+def _read_all(response: _Response) -> bytes:
+    try:
+        body = response.read()
+    except BaseException:
+        response.discard()
+        raise
+    response.release()
+    return body
+
+
+def _read_limited(response: _Response, max_lines: int | None, deadline: float) -> bytes:
+    """The body, read chunk by chunk; past ``max_lines`` lines (if given) or ``deadline``
+    the connection is closed (so the engine stops sending) and the query refused."""
+    chunks, lines = [], 0
+    try:
+        while True:
+            try:
+                chunk = response.read1(_CHUNK)
+            except socket.timeout:
+                raise QueryTimeout("the query ran past the time limit and was stopped") from None
+            if not chunk:
+                break
+            lines += chunk.count(b"\n")
+            if max_lines is not None and lines > max_lines:
+                raise _TooManyLines()
+            if time.monotonic() > deadline:
+                raise QueryTimeout("the query ran past the time limit and was stopped")
+            chunks.append(chunk)
+    except BaseException:
+        response.discard()  # never handed back to the pool half-read
+        raise
+    response.release()
+    return b"".join(chunks)
+
+
+def _solutions_from_json(body: bytes) -> QueryResult:
+    """SPARQL JSON results (with Virtuoso's ``typed-literal``) as rows or a boolean."""
+    decoded = json.loads(body)
+    if "boolean" in decoded:
+        return bool(decoded["boolean"])
+    variables = list(decoded.get("head", {}).get("vars", []))
+    bindings = decoded.get("results", {}).get("bindings", [])
+    if variables == ["__ASK_RETVAL"]:  # Virtuoso's ASK: one row, 1 or 0
+        return any(binding.get("__ASK_RETVAL", {}).get("value") == "1" for binding in bindings)
+    rows = Rows(variables)
+    for binding in bindings:
+        rows.rows.append({name: _term_from_json(value) for name, value in binding.items()})
+    return rows
+
+
+def _term_from_json(value: dict) -> Term:
+    kind = value.get("type")
+    if kind == "uri":
+        return URIRef(value["value"])
+    if kind == "bnode":
+        return BNode(value["value"].removeprefix("nodeID://"))
+    if "xml:lang" in value:
+        return Literal(value["value"], lang=value["xml:lang"])
+    datatype = value.get("datatype")
+    if datatype is None or datatype == _XSD_STRING:
+        return Literal(value["value"])
+    return Literal(value["value"], datatype=URIRef(datatype))
+
+
+def _rows_as_tsv(rows: Rows) -> bytes:
+    """Rows as SPARQL TSV (lossless), the text :func:`convert_answer` reads."""
+    lines = ["\t".join(f"?{name}" for name in rows.variables)]
+    for row in rows:
+        lines.append("\t".join(binding_text(row[name]) if name in row else "" for name in rows.variables))
+    return ("\n".join(lines) + "\n").encode("utf-8")
+
+
+__all__ = ["SERVICE_GRAPH", "SparqlHttpStore"]
