@@ -8,7 +8,7 @@ import pytest
 from rdflib import BNode, Literal, URIRef
 from rdflib.namespace import RDFS, XSD
 
-from kb.errors import BadInput
+from kb.errors import BadInput, RoboEarthError
 from kb.knowledge import KnowledgeBase
 from kb.settings import Settings
 from kb.sparql.checks import is_update
@@ -55,12 +55,19 @@ def test_failure_while_replacing_keeps_the_old_graph(graph_store):
     assert labels(store) == ["old"]
 
 
-def test_a_failing_update_changes_nothing(graph_store):
+def test_a_failing_update_changes_nothing(graph_store, store_kind):
     store = graph_store
     store.replace_graph(G, [(S, RDFS.label, Literal("old"))])
-    with pytest.raises(RuntimeError, match="absent> does not exist"):  # pyoxigraph's own error
+    # pyoxigraph's own error embedded; a server's failure answer, named, over HTTP.
+    failure = RuntimeError if store_kind == "embedded" else RoboEarthError
+    with pytest.raises(failure) as caught:
         # The second operation fails (no such graph), so the first must not stick.
         store.update(f"DROP GRAPH <{G}> ; DROP GRAPH <http://example.org/absent>")
+    assert type(caught.value) is failure
+    # Each engine names the graph it refused (Virtuoso: one it never saw created).
+    assert "does not exist" in str(caught.value) or "not been explicitly created" in str(caught.value)
+    if store_kind != "embedded":
+        assert caught.value.code == "store_failed"
     assert labels(store) == ["old"]
 
 
