@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.mapping.fusion import fuse_log_odds  # noqa: E402
-from kb.mapping.octomap import OctoMap, octomap_from_voxels, read_octomap, write_bt  # noqa: E402
+from kb.mapping.octomap import octomap_from_voxels, read_octomap, write_bt  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOEARTH_SHARED_DATA", REPOSITORY.parent / "shared" / "data"))

@@ -170,9 +170,12 @@ def test_admission_a_bounded_queue_a_share_per_client_and_no_time_lost_waiting(s
     _warm(server)
     outcomes: dict[str, tuple] = {}
 
+    finished: dict[str, float] = {}
+
     def send(name: str, text: str, client: str) -> threading.Thread:
         def run():
             outcomes[name] = _get_with_headers(_query_url(server, text), client=client)
+            finished[name] = time.monotonic()
         thread = threading.Thread(target=run)
         thread.start()
         time.sleep(0.3)  # in this order
@@ -197,12 +200,14 @@ def test_admission_a_bounded_queue_a_share_per_client_and_no_time_lost_waiting(s
 
     assert outcomes["a: runaway"][0] == outcomes["b: runaway"][0] == 503
     assert json.loads(outcomes["a: runaway"][1])["error"]["code"] == "query_timeout"
-    # The queued ones waited past their own time limit (about as long as the runaways
-    # ran) and were answered all the same: the wait is not theirs.
+    # The queued ones waited until a runaway was stopped at its limit (most of their own
+    # limit: they were sent 0.6 and 0.9 s after it) and were answered all the same. That
+    # a wait past a query's whole limit is not counted is shown on the remote store below,
+    # through the same gate, where the short ones wait for two runaways in turn.
+    first_stopped = min(finished["a: runaway"], finished["b: runaway"])
     for name in ("a: short", "c: short"):
-        status, _, elapsed, _ = outcomes[name]
-        assert status == 200, (name, outcomes[name][1])
-        assert elapsed > TIME_LIMIT
+        assert outcomes[name][0] == 200, (name, outcomes[name][1])
+        assert finished[name] >= first_stopped
 
 
 @pytest.fixture(scope="module")

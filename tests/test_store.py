@@ -10,7 +10,6 @@ from rdflib.namespace import RDFS, XSD
 
 from kb.errors import BadInput, RoboEarthError
 from kb.knowledge import KnowledgeBase
-from kb.settings import Settings
 from kb.sparql.checks import is_update
 from kb.store import OxigraphStore, Rows
 from tests import engines
