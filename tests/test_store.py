@@ -375,3 +375,24 @@ def test_no_result_iterator_outlives_its_thread_in_a_traceback(tmp_path):
         gc.enable()
         store.close()
     assert unraisable == []
+
+
+def test_an_engine_that_never_answers_is_a_store_timeout():
+    """A SPARQL server that takes the connection and says nothing: the store gives up at
+    its timeout with a 503 that names the endpoint, never hangs the caller."""
+    import socket
+
+    from kb.store.sparql_http import SparqlHttpStore
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        url = f"http://127.0.0.1:{silent.getsockname()[1]}/sparql"
+        store = SparqlHttpStore(url, timeout=0.5)
+        try:
+            with pytest.raises(RoboEarthError) as caught:
+                store.update("INSERT DATA { <http://x/s> <http://x/p> <http://x/o> }")
+        finally:
+            store.close()
+    assert caught.value.code == "store_timeout" and caught.value.status == 503
+    assert url in caught.value.message

@@ -8,6 +8,7 @@ import re
 
 import pytest
 
+from kb.errors import BadInput
 from kb.knowledge import KnowledgeBase
 from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.service.requests import MapRequest, map_service
@@ -76,3 +77,36 @@ def test_import_refuses_a_damaged_export_before_writing(tmp_path):
     target = KnowledgeBase(Settings.load({"data": str(tmp_path / "target")}, environ={}))
     assert target.store.graph_names() == []
     target.close()
+
+
+def test_export_and_import_refuse_what_is_not_theirs(tmp_path):
+    from kb.transfer import export_knowledge, import_knowledge
+
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path / "data")}, environ={}))
+    try:
+        occupied = tmp_path / "occupied"
+        occupied.mkdir()
+        (occupied / "notes.txt").write_text("keep me")
+        with pytest.raises(BadInput) as caught:
+            export_knowledge(knowledge_base, occupied)
+        assert caught.value.code == "folder_not_empty" and str(occupied) in caught.value.message
+        assert (occupied / "notes.txt").read_text() == "keep me"
+
+        with pytest.raises(BadInput) as caught:
+            import_knowledge(knowledge_base, tmp_path / "nowhere")
+        assert caught.value.code == "not_an_export" and "not an export folder" in caught.value.message
+
+        export = tmp_path / "export"
+        export_knowledge(knowledge_base, export)
+        (export / "knowledge.nq").write_text("<http://x/s> <http://x/p> .\n")  # no object
+        with pytest.raises(BadInput) as caught:
+            import_knowledge(knowledge_base, export)
+        assert caught.value.code == "bad_export" and "do not parse" in caught.value.message
+
+        (export / "knowledge.nq").write_text("<http://x/s> <http://x/p> <http://x/o> <http://x/g> .\n")
+        with pytest.raises(BadInput) as caught:  # the manifest counts no quad
+            import_knowledge(knowledge_base, export)
+        assert caught.value.code == "bad_export" and "disagree with its manifest" in caught.value.message
+        assert knowledge_base.store.graph_names() == []
+    finally:
+        knowledge_base.close()
