@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kb.compiled import kernel
+from kb.compiled import inline, kernel
 from kb.errors import BadInput
 from kb.mapping.octomap import (FREE_LOG_ODDS, KEY_OFFSET, OCCUPIED_LOG_ODDS, TREE_DEPTH,
                                 OctoMap)
@@ -209,6 +209,14 @@ def _intervals(origin: np.ndarray, size: np.ndarray, values: np.ndarray,
 _CUBES_OK, _BAD_CUBE, _UNSORTED, _OVERLAP = 0, 1, 2, 3
 
 
+@inline
+def _grown(array, used, capacity):
+    """``array`` moved into a new one of ``capacity`` elements (its first ``used`` kept)."""
+    grown = np.empty(capacity, array.dtype)
+    grown[:used] = array[:used]
+    return grown
+
+
 @kernel
 def _cubes(origin, size):
     """Morton interval and level of each cube; ``(lo, hi, level, status, row)`` where
@@ -290,15 +298,9 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high, 
             k = i + np.searchsorted(s_hi[i:], next_update, side="right")
             if emitted + (k - i) > capacity:
                 capacity = 2 * capacity + (k - i)
-                grown_lo = np.empty(capacity, np.int64)
-                grown_lo[:emitted] = out_lo[:emitted]
-                out_lo = grown_lo
-                grown_level = np.empty(capacity, np.int64)
-                grown_level[:emitted] = out_level[:emitted]
-                out_level = grown_level
-                grown_val = np.empty(capacity, np.float32)
-                grown_val[:emitted] = out_val[:emitted]
-                out_val = grown_val
+                out_lo = _grown(out_lo, emitted, capacity)
+                out_level = _grown(out_level, emitted, capacity)
+                out_val = _grown(out_val, emitted, capacity)
             out_lo[emitted:emitted + k - i] = s_lo[i:k]
             out_level[emitted:emitted + k - i] = s_level[i:k]
             out_val[emitted:emitted + k - i] = s_val[i:k]
@@ -310,15 +312,9 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high, 
             k = j + np.searchsorted(u_hi[j:], next_stored, side="right")
             if emitted + (k - j) > capacity:
                 capacity = 2 * capacity + (k - j)
-                grown_lo = np.empty(capacity, np.int64)
-                grown_lo[:emitted] = out_lo[:emitted]
-                out_lo = grown_lo
-                grown_level = np.empty(capacity, np.int64)
-                grown_level[:emitted] = out_level[:emitted]
-                out_level = grown_level
-                grown_val = np.empty(capacity, np.float32)
-                grown_val[:emitted] = out_val[:emitted]
-                out_val = grown_val
+                out_lo = _grown(out_lo, emitted, capacity)
+                out_level = _grown(out_level, emitted, capacity)
+                out_val = _grown(out_val, emitted, capacity)
             for m in range(j, k):
                 value = np.float32(0.0) + u_val[m]  # a new node's log-odds is 0
                 if not assign:
@@ -362,15 +358,9 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high, 
                 first, last = (s0, s1) if only_map else (u0, u1)
                 if emitted + (last - first) > capacity:
                     capacity = 2 * capacity + (last - first)
-                    grown_lo = np.empty(capacity, out_lo.dtype)
-                    grown_lo[:emitted] = out_lo[:emitted]
-                    out_lo = grown_lo
-                    grown_level = np.empty(capacity, out_level.dtype)
-                    grown_level[:emitted] = out_level[:emitted]
-                    out_level = grown_level
-                    grown_val = np.empty(capacity, out_val.dtype)
-                    grown_val[:emitted] = out_val[:emitted]
-                    out_val = grown_val
+                    out_lo = _grown(out_lo, emitted, capacity)
+                    out_level = _grown(out_level, emitted, capacity)
+                    out_val = _grown(out_val, emitted, capacity)
                 for i in range(first, last):
                     if only_map:
                         cube_lo, cube_level, value = s_lo[i], s_level[i], s_val[i]
@@ -408,15 +398,9 @@ def _overlay(s_lo, s_hi, s_level, s_val, u_lo, u_hi, u_level, u_val, low, high, 
                     changed += np.int64(1) << (3 * lvl)
                 if emitted == capacity:
                     capacity = 2 * capacity
-                    grown_lo = np.empty(capacity, out_lo.dtype)
-                    grown_lo[:emitted] = out_lo[:emitted]
-                    out_lo = grown_lo
-                    grown_level = np.empty(capacity, out_level.dtype)
-                    grown_level[:emitted] = out_level[:emitted]
-                    out_level = grown_level
-                    grown_val = np.empty(capacity, out_val.dtype)
-                    grown_val[:emitted] = out_val[:emitted]
-                    out_val = grown_val
+                    out_lo = _grown(out_lo, emitted, capacity)
+                    out_level = _grown(out_level, emitted, capacity)
+                    out_val = _grown(out_val, emitted, capacity)
                 out_lo[emitted] = a
                 out_level[emitted] = lvl
                 out_val[emitted] = value
