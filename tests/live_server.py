@@ -130,6 +130,29 @@ def description_children(pid: int) -> list[int]:
             for child in descendants(forkserver)]
 
 
+def assert_bounded_work_dies_with_the_server(server: LiveServer, send_work) -> None:
+    """Start ``send_work()`` (a request whose work runs in a bounded child; it may fail
+    once the server is gone) in a thread, SIGKILL the server once the child is working,
+    as the OOM killer would, and assert that the child and the forkserver end with it."""
+    import signal
+    import threading
+
+    work = threading.Thread(target=send_work)
+    work.start()
+    deadline = time.monotonic() + 20
+    while not description_children(server.pid) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert description_children(server.pid), "the work never reached a child process"
+    working = description_children(server.pid) + descendants(server.pid)  # and the forkserver
+    server.process.send_signal(signal.SIGKILL)
+    server.process.wait()
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in working) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(alive(pid) for pid in working), "a child process outlived the killed server"
+    work.join()
+
+
 def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]

@@ -5,7 +5,6 @@ or memory limit is stopped with 413 and nothing stored, and no child outlives th
 from __future__ import annotations
 
 import json
-import signal
 import threading
 import time
 import urllib.error
@@ -17,7 +16,7 @@ import pytest
 
 from kb.mapping.octomap import read_octomap, write_bt
 from tests.conftest import shared_file
-from tests.live_server import alive, descendants, description_children, running_server
+from tests.live_server import (assert_bounded_work_dies_with_the_server, description_children, running_server)
 from tests.service_client import multipart
 
 
@@ -122,20 +121,7 @@ def test_a_fusion_past_a_limit_is_refused_and_nothing_is_stored(tmp_path, campus
 
 def test_the_fusing_child_dies_with_a_killed_server(tmp_path, campus_update):
     with _server(tmp_path) as doomed:
-        work = threading.Thread(target=lambda: _merge_quietly(doomed, campus_update))
-        work.start()
-        deadline = time.monotonic() + 20
-        while not description_children(doomed.pid) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert description_children(doomed.pid), "the update never reached a child process"
-        working = description_children(doomed.pid) + descendants(doomed.pid)  # and the forkserver
-        doomed.process.send_signal(signal.SIGKILL)  # as the OOM killer would
-        doomed.process.wait()
-        deadline = time.monotonic() + 10
-        while any(alive(pid) for pid in working) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(alive(pid) for pid in working), "a child process outlived the killed server"
-        work.join()
+        assert_bounded_work_dies_with_the_server(doomed, lambda: _merge_quietly(doomed, campus_update))
 
 
 def _merge_quietly(server, update: bytes) -> None:

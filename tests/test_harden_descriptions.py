@@ -9,7 +9,6 @@ reaches the reasoner and only the child process's time and memory limits stop it
 from __future__ import annotations
 
 import json
-import signal
 import socket
 import threading
 import time
@@ -23,7 +22,7 @@ import pytest
 from kb.robot.description import read_robot_description, robot_info
 from kb.service.demo import DEMO_ENVIRONMENT
 from tests.conftest import shared_file
-from tests.live_server import alive, descendants, description_children, rss_mib, running_server, seed_demo_data
+from tests.live_server import (alive, assert_bounded_work_dies_with_the_server, description_children, rss_mib, running_server, seed_demo_data)
 from tests.robot_fixtures import chain_urdf, nested_rdfxml, star_urdf
 from tests.service_client import multipart
 
@@ -219,20 +218,7 @@ def test_the_work_stops_when_the_client_has_gone(uncapped):
 
 
 def test_the_child_dies_with_a_killed_server(doomed):
-    work = threading.Thread(target=lambda: _upload_robot_quietly(doomed))
-    work.start()
-    deadline = time.monotonic() + 10
-    while not _work_children(doomed) and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert _work_children(doomed), "the upload never reached a child process"
-    working = _work_children(doomed) + descendants(doomed.pid)  # and the forkserver
-    doomed.process.send_signal(signal.SIGKILL)  # as the OOM killer would
-    doomed.process.wait()
-    deadline = time.monotonic() + 10
-    while any(alive(pid) for pid in working) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not any(alive(pid) for pid in working), "a child process outlived the killed server"
-    work.join()
+    assert_bounded_work_dies_with_the_server(doomed, lambda: _upload_robot_quietly(doomed))
 
 
 def _upload_robot_quietly(server) -> None:
