@@ -43,7 +43,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.sparql import OXIGRAPH, load, prepare  # noqa: E402
+from benchmarks.sparql import OXIGRAPH, compare, prepare  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
 from kb.settings import Settings  # noqa: E402
@@ -72,24 +72,12 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
                "ROBOEARTH_QUERY_WORKERS": "0"}
         with running_server(data / "remote-data", data / "gunicorn-remote.log", environment=env,
                             gunicorn=True, workers=workers) as ours:
-            ours_host = ours.url.removeprefix("http://")
-            load(ours_host, "/sparql", clients, 1.0)
-            load(host, "/query", clients, 1.0)
-            figures: dict[str, list] = {"service": [], "engine": []}
-            for run in range(runs):
-                for name, target, path in (("service", ours_host, "/sparql"), ("engine", host, "/query")):
-                    rate, median_ms, errors = load(target, path, clients, seconds)
-                    figures[name].append((rate, median_ms))
-                    print(f"run {run + 1} {name:8s} {rate:8.0f} requests/s  median {median_ms:6.2f} ms"
-                          f"  errors {errors}", flush=True)
+            figures = compare({"service": (ours.url.removeprefix("http://"), "/sparql"),
+                               "engine": (host, "/query")}, runs, clients, seconds)
     finally:
         process.terminate()
         process.wait(10)
-    rates = {name: statistics.median(rate for rate, _ in values) for name, values in figures.items()}
-    for name, values in figures.items():
-        print(f"{name:8s} {rates[name]:.0f} requests/s, median latency "
-              f"{statistics.median(ms for _, ms in values):.2f} ms (median of {runs} runs)")
-    print(f"ratio: {rates['service'] / rates['engine']:.2f} of the engine's throughput, remote store, "
+    print(f"ratio: {figures['service'][0] / figures['engine'][0]:.2f} of the engine's throughput, remote store, "
           f"{workers} service process(es) (goal >= 0.6)")
 
 

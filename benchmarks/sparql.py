@@ -192,27 +192,34 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
         try:
             wait_until_up(f"http://127.0.0.1:{oxigraph_port}/query?query=ASK%7B%7D", peer)
             with running_server(data, data / "gunicorn.log", gunicorn=True) as ours:
-                ours_host = ours.url.removeprefix("http://")
-                load(ours_host, "/sparql", clients, 1.0)  # warm: start the query workers
-                load(f"127.0.0.1:{oxigraph_port}", "/query", clients, 1.0)
-                figures = {"ours": [], "oxigraph": []}
-                for run in range(runs):
-                    for name, host, path in (("ours", ours_host, "/sparql"),
-                                             ("oxigraph", f"127.0.0.1:{oxigraph_port}", "/query")):
-                        rate, median_ms, errors = load(host, path, clients, seconds)
-                        figures[name].append((rate, median_ms))
-                        print(f"run {run + 1} {name:8s} {rate:8.0f} answers/s  median {median_ms:6.2f} ms"
-                              f"  errors {errors}", flush=True)
+                figures = compare({"ours": (ours.url.removeprefix("http://"), "/sparql"),
+                                   "oxigraph": (f"127.0.0.1:{oxigraph_port}", "/query")},
+                                  runs, clients, seconds)
         finally:
             peer.terminate()
             peer.wait(timeout=10)
-    ours_rate = statistics.median(rate for rate, _ in figures["ours"])
-    peer_rate = statistics.median(rate for rate, _ in figures["oxigraph"])
-    print(f"ours:     {ours_rate:.0f} answers/s, median latency "
-          f"{statistics.median(ms for _, ms in figures['ours']):.2f} ms (median of {runs} runs)")
-    print(f"oxigraph: {peer_rate:.0f} answers/s, median latency "
-          f"{statistics.median(ms for _, ms in figures['oxigraph']):.2f} ms (median of {runs} runs)")
-    print(f"ratio:    {ours_rate / peer_rate:.2f} of oxigraph's throughput (goal >= 0.3)")
+    print(f"ratio:    {figures['ours'][0] / figures['oxigraph'][0]:.2f} of oxigraph's throughput (goal >= 0.3)")
+
+
+def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
+            seconds: float) -> dict[str, tuple[float, float]]:
+    """Load each of ``targets`` (name -> (host:port, path)) once to warm it (the service
+    starts its query workers), then ``runs`` times each in turn, printing every run; return
+    name -> (median answers/s, median of the runs' median latencies in ms)."""
+    for host, path in targets.values():
+        load(host, path, clients, 1.0)
+    figures: dict[str, list[tuple[float, float]]] = {name: [] for name in targets}
+    for run in range(runs):
+        for name, (host, path) in targets.items():
+            rate, median_ms, errors = load(host, path, clients, seconds)
+            figures[name].append((rate, median_ms))
+            print(f"run {run + 1} {name:8s} {rate:8.0f} answers/s  median {median_ms:6.2f} ms"
+                  f"  errors {errors}", flush=True)
+    medians = {name: (statistics.median(rate for rate, _ in values),
+                      statistics.median(ms for _, ms in values)) for name, values in figures.items()}
+    for name, (rate, ms) in medians.items():
+        print(f"{name + ':':9s} {rate:.0f} answers/s, median latency {ms:.2f} ms (median of {runs} runs)")
+    return medians
 
 
 def runaway(data: Path) -> None:
