@@ -163,15 +163,18 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
 
     location = data / f"scale-store-{environments}-{maps}"
     if not location.exists():
-        quads = data / f"scale-{environments}-{maps}.nq"
         started = time.monotonic()
-        lines = write(quads, environments, maps, Settings.load(environ={}).base_iri)
-        print(f"generated {lines} quads in {time.monotonic() - started:.0f} s", flush=True)
+        files, quads = write(data / f"scale-{environments}-{maps}.nq", environments, maps,
+                             Settings.load(environ={}).base_iri, parts=os.cpu_count() or 1)
+        print(f"generated {quads} quads in {len(files)} files in {time.monotonic() - started:.0f} s", flush=True)
         started = time.monotonic()
-        subprocess.run([str(OXIGRAPH), "load", "--location", str(location), "--file", str(quads)],
-                       check=True, capture_output=True)
+        # The files are read in parallel; --lenient skips the validation of text our own
+        # exporter wrote (about 10% of the load time).
+        subprocess.run([str(OXIGRAPH), "load", "--lenient", "--location", str(location), "--file",
+                        *map(str, files)], check=True, capture_output=True)
         print(f"oxigraph load: {time.monotonic() - started:.0f} s", flush=True)
-        quads.unlink()
+        for path in files:
+            path.unlink()
     demo = data / "scale-demo"
     if not (demo / "export").exists():
         knowledge_base = KnowledgeBase(Settings.load({"data": str(demo / "data")}, environ={}))
@@ -183,7 +186,9 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
     for folder in (working, shared):
         if folder.exists():
             shutil.rmtree(folder)
-    subprocess.run(["cp", "-r", str(location), str(working)], check=True)
+    # A backup on the same file system is hard links to the loaded store's files.
+    subprocess.run([str(OXIGRAPH), "backup", "--location", str(location), "--destination", str(working)],
+                   check=True, capture_output=True)
     process, host = engine(working, data / "engine-scale.log")
     env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
            "ROBOEARTH_QUERY_WORKERS": "0"}
