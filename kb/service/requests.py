@@ -20,7 +20,7 @@ import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from rdflib import Literal, URIRef
@@ -38,8 +38,7 @@ from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, 
 from kb.mapping.octomap import OctoMap, read_octomap
 from kb.robot.description import RobotInfo, robot_info
 from kb.store import Triple
-from kb.service.robots import (load_robot_model, register_robot, robot_exists, robot_notes,
-                               stored_robot_info)
+from kb.service.robots import load_robot_model, register_robot, robot_exists, stored_robot_info
 from kb.vocab import RE
 
 #: Kinds of map that come back with every answer for the environment, as they are.
@@ -173,8 +172,7 @@ class MapService:
             map_id = self.kb.uid_of(str(row["map"]), "maps")
             if str(row["kind"]) in ATTACHED_KINDS and map_id is not None:
                 answers.append(read_map(self.kb, map_id).to_json(self.kb, generated=False))
-        warnings = robot_notes(self.kb, robot)[0]
-        warnings += [warning for warning in info.warnings if warning not in warnings]
+        warnings = list(info.warnings)
         answer = {"environment": environment, "robot": robot,
                   "laser": {"link": info.laser.link, "iri": info.laser.iri, "height": info.laser.height},
                   "maps": answers, "warnings": warnings}
@@ -261,15 +259,18 @@ class MapService:
         return uid
 
     def robot_shape(self, robot: str, request: MapRequest) -> RobotInfo:
-        """The robot's laser and bounding box at the requested joint positions."""
+        """The robot's laser and bounding box at the requested joint positions; its
+        warnings are those noted at registration, then any new ones of this shape."""
         stored = stored_robot_info(self.kb, robot)  # the facts derived at registration
         if request.laser is None and not request.joint_positions:
             return stored
         model = load_robot_model(self.kb, robot)
         # The base laser chosen at registration (among candidates one environment decided
         # between, maybe) stays the base laser when only the joints move.
-        return robot_info(model, laser=request.laser or stored.laser.iri,
+        info = robot_info(model, laser=request.laser or stored.laser.iri,
                           joint_positions=dict(request.joint_positions))
+        return replace(info, warnings=stored.warnings + [
+            warning for warning in info.warnings if warning not in stored.warnings])
 
     def plan(self, facts: dict, octomap_record: MapRecord, info: RobotInfo) -> list[Planned]:
         """The maps this robot needs, as voxel layers of the environment's OctoMap."""
