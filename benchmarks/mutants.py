@@ -78,7 +78,7 @@ MUTANTS: tuple[Mutant, ...] = (
              "found = []"),),
            ("tests/test_service.py",)),
     Mutant("a new lock per call", "kb/service/requests.py",
-           (("return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]", "return threading.Lock()"),),
+           (("return [self._map_locks[stripe] for stripe in stripes]", "return [threading.Lock() for _ in stripes]"),),
            ("tests/test_service.py", "tests/test_concurrency_http.py")),
     # -- more of the same families
     Mutant("the ground clearance ignored", "kb/service/requests.py",

@@ -20,6 +20,7 @@ import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -111,10 +112,9 @@ class MapService:
 
     def __init__(self, knowledge_base: KnowledgeBase) -> None:
         self.kb = knowledge_base
-        # Striped: a map's lock is one of a fixed few, chosen by its id (a hash), so the
-        # locks do not grow with the maps. Only one is held at a time: no deadlock. They
-        # hold across the processes that share the data folder (kb/locks.py), so a map is
-        # made once however many processes serve the store.
+        # Striped (see _locks_for), taken in one order: no deadlock. They hold across the
+        # processes that share the data folder (kb/locks.py), so a map is made once however
+        # many processes serve the store.
         folder = Path(knowledge_base.settings.data) / "locks"
         self._map_locks = [SharedLock(folder / f"maps-{stripe:02d}.lock") for stripe in range(_MAP_LOCKS)]
         self._octomaps: OrderedDict[str, OctoMap] = OrderedDict()
@@ -165,8 +165,7 @@ class MapService:
 
         answers = [octomap_record.to_json(self.kb, generated=False)]
         robot_iri = self.kb.iri("robots", robot)
-        for planned in plan:
-            record, generated = self._reuse_or_make(planned, facts, octomap_record, robot_iri)
+        for record, generated in self._reuse_or_make(plan, facts, octomap_record, robot_iri):
             answers.append(record.to_json(self.kb, generated=generated))
         for row in self.kb.run("environment-maps", environment=URIRef(facts["iri"])):
             map_id = self.kb.uid_of(str(row["map"]), "maps")
@@ -302,25 +301,43 @@ class MapService:
                            threshold=double(self.kb.settings.occupancy_threshold))
         return sorted(self.kb.uid_of(str(row["map"]), "maps") for row in rows)
 
-    def _reuse_or_make(self, planned: Planned, facts: dict, octomap_record: MapRecord,
-                       robot_iri: str) -> tuple[MapRecord, bool]:
-        with self._lock_for(planned.map_id):
-            found = self.find_suitable(octomap_record.iri, planned.kind, planned.first_layer, planned.last_layer)
-            if found:
-                record = read_map(self.kb, found[0])
-                if robot_iri not in record.robots:
-                    self.kb.store.add_to_graph(record.iri, [(URIRef(record.iri), RE.servedRobot, URIRef(robot_iri))])
-                    record.robots = sorted(record.robots + [robot_iri])
-                return record, False
-            self._make(planned, facts, octomap_record, robot_iri)
-            return read_map(self.kb, planned.map_id), True
+    def _reuse_or_make(self, plan: list[Planned], facts: dict, octomap_record: MapRecord,
+                       robot_iri: str) -> list[tuple[MapRecord, bool]]:
+        """Each planned map, in the plan's order, with whether this call made it.
 
-    def _lock_for(self, map_id: str) -> SharedLock:
-        return self._map_locks[int(map_id[:8], 16) % _MAP_LOCKS]
+        The maps made are committed in one write (their files first): one round trip to a
+        store on a server and one change of the shared generation, however many maps the
+        robot needed.
+        """
+        with ExitStack() as held:
+            for lock in self._locks_for([planned.map_id for planned in plan]):
+                held.enter_context(lock)
+            kept: dict[Planned, MapRecord] = {}
+            made: dict[str, list[Triple]] = {}
+            for planned in plan:
+                found = self.find_suitable(octomap_record.iri, planned.kind, planned.first_layer, planned.last_layer)
+                if found:
+                    record = kept[planned] = read_map(self.kb, found[0])
+                    if robot_iri not in record.robots:
+                        self.kb.store.add_to_graph(record.iri, [(URIRef(record.iri), RE.servedRobot, URIRef(robot_iri))])
+                        record.robots = sorted(record.robots + [robot_iri])
+                else:
+                    made[self.kb.iri("maps", planned.map_id)] = self.map_graph(
+                        planned, facts, octomap_record, [robot_iri])[0]
+            if made:
+                self.kb.store.replace_graphs(made)
+            return [(kept[planned], False) if planned in kept else (read_map(self.kb, planned.map_id), True)
+                    for planned in plan]
 
-    def _make(self, planned: Planned, facts: dict, octomap_record: MapRecord, robot_iri: str) -> None:
-        self.kb.store.replace_graph(self.kb.iri("maps", planned.map_id),
-                                    self.map_graph(planned, facts, octomap_record, [robot_iri])[0])
+    def _locks_for(self, map_ids: list[str]) -> list[SharedLock]:
+        """The locks of these maps, each once, in the one order every caller takes them in
+        (so two requests that each need two maps never hold one and wait for the other's).
+
+        Striped: a map's lock is one of a fixed few, chosen by its id (a hash), so the locks
+        do not grow with the maps.
+        """
+        stripes = sorted({int(map_id[:8], 16) % _MAP_LOCKS for map_id in map_ids})
+        return [self._map_locks[stripe] for stripe in stripes]
 
     def map_graph(self, planned: Planned, facts: dict, octomap_record: MapRecord,
                   robots: list[str]) -> tuple[list[Triple], OccupancyGrid]:
