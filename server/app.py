@@ -12,6 +12,7 @@ import kb
 from kb.errors import Forbidden, Unauthorized
 from kb.knowledge import KnowledgeBase
 from kb.service.descriptions import description_runner
+from kb.service.requests import map_service
 from kb.settings import Settings
 from kb.sparql.admission import QUERY_CLIENT
 from server.errors import register_error_handlers
@@ -61,6 +62,8 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
         # Uploaded descriptions are read in children of a forkserver: start it now, so that
         # the first upload does not wait for its imports.
         knowledge_base.component(description_runner).warm()
+        # And the first map it makes should not wait for the kernels maps are made with.
+        map_service(knowledge_base).warm()
     # Werkzeug refuses bodies over this before a view reads them (answered as 413).
     app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
     init_knowledge_base(app, knowledge_base)

@@ -24,6 +24,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 from rdflib import Literal, URIRef
 from rdflib.namespace import PROV, RDF
 
@@ -36,7 +37,7 @@ from kb.locks import SharedLock
 from kb.literals import double, integer, now_literal
 from kb.service.maps import (MapRecord, generated_map_id, map_header, read_map, software_agent,
                              store_grid_files)
-from kb.mapping.octomap import OctoMap, read_octomap
+from kb.mapping.octomap import OctoMap, octomap_from_voxels, read_octomap, write_bt, write_ot
 from kb.robot.description import RobotInfo, robot_info
 from kb.store import Triple
 from kb.service.robots import load_robot_model, register_robot, robot_exists, stored_robot_info
@@ -121,6 +122,12 @@ class MapService:
         self._octomaps_lock = threading.Lock()
         self._answers: OrderedDict[tuple, tuple[int, dict]] = OrderedDict()
         self._answers_lock = threading.Lock()
+
+    def warm(self) -> None:
+        """Load the kernels maps are made with (decoding, projection) now, in a background
+        thread, so that the first map a new server process makes does not wait for numba's
+        imports and disk cache (0.6 to 1.4 s in ``benchmarks/scale.py``)."""
+        threading.Thread(target=_load_map_kernels, name="map kernels", daemon=True).start()
 
     # -- the request -------------------------------------------------------------------
 
@@ -406,3 +413,13 @@ def map_service(knowledge_base: KnowledgeBase) -> MapService:
 def _in_one_layer(floor: float, resolution: float, a: float, b: float) -> bool:
     """Whether heights ``a`` and ``b`` above the floor lie in one voxel layer."""
     return layer_index(floor + a, resolution) == layer_index(floor + b, resolution)
+
+
+def _load_map_kernels() -> None:
+    """Decode a tree of a few voxels from .bt and .ot and project it: every kernel a map is
+    made with is then compiled for the array types real work passes."""
+    occupied = np.zeros((2, 2, 2), bool)
+    occupied[:, :, 0] = True
+    tree = octomap_from_voxels(occupied, ~occupied, 0.1)
+    for data in (write_bt(tree), write_ot(tree)):
+        project_layers(read_octomap(data), 0, 1, 0.5)
