@@ -7,6 +7,7 @@ line per variable the caller binds. Values are bound with the store's substituti
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -99,14 +100,38 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
         A bound variable is the target of an ``AS`` or the query projects ``*`` (the
         service's queries never do).
     """
+    projects_all, sites = _variable_sites(text)
+    if projects_all:
+        raise ValueError("a query that projects * cannot be given bindings")
+    pieces, last = [], 0
+    for start, end, name, place in sites:
+        if name not in terms:
+            continue
+        if place == "as":
+            raise ValueError(f"the bound variable ?{name} is the target of AS")
+        term = terms[name]
+        pieces.append(text[last:start])
+        pieces.append(f"({term} AS ?{name})" if place == "projection"
+                      else f"({term})" if place == "condition" else term)
+        last = end
+    pieces.append(text[last:])
+    return "".join(pieces)
+
+
+@functools.lru_cache(maxsize=256)
+def _variable_sites(text: str) -> tuple[bool, tuple[tuple[int, int, str, str], ...]]:
+    """Whether ``text`` projects ``*``, and where each of its variables stands: (start,
+    end, name, place), place one of ``projection``, ``condition`` (GROUP BY / ORDER BY),
+    ``as`` (the target of an ``AS``) or ``term``. Scanned once per text (the service's
+    queries are few), so binding costs a join of the pieces."""
     masked = _NOT_SYNTAX.sub(lambda match: " " * len(match.group(0)), text)
     select = _SELECT.search(masked)
     where = _WHERE_GROUP.search(masked)
     projection = (select.end(), where.end() if where else len(masked)) if select else (0, 0)
-    if select and masked[projection[0]:projection[1]].strip().split()[:1] in (["*"], ["DISTINCT", "*"]):
-        raise ValueError("a query that projects * cannot be given bindings")
+    projects_all = bool(select) and masked[projection[0]:projection[1]].strip().split()[:1] in (
+        ["*"], ["DISTINCT", "*"])
     conditions = [match.span(1) for match in _CONDITIONS.finditer(masked)]
-    pieces, last, depth = [], 0, 0
+    sites, depth = [], 0
     for position, character in enumerate(masked):
         if character == "(":
             depth += 1
@@ -114,16 +139,15 @@ def substituted(text: str, terms: Mapping[str, str]) -> str:
             depth -= 1
         elif character in "?$":
             match = _VARIABLE.match(masked, position)
-            if match is None or match.group(1) not in terms or (position and masked[position - 1].isalnum()):
+            if match is None or (position and masked[position - 1].isalnum()):
                 continue
-            term = terms[match.group(1)]
             if _AS_BEFORE.search(masked[:position]):
-                raise ValueError(f"the bound variable ?{match.group(1)} is the target of AS")
-            in_projection = projection[0] <= position < projection[1] and depth == 0
-            in_conditions = depth == 0 and any(start <= position < end for start, end in conditions)
-            pieces.append(text[last:position])
-            pieces.append(f"({term} AS ?{match.group(1)})" if in_projection
-                          else f"({term})" if in_conditions else term)
-            last = match.end()
-    pieces.append(text[last:])
-    return "".join(pieces)
+                place = "as"
+            elif projection[0] <= position < projection[1] and depth == 0:
+                place = "projection"
+            elif depth == 0 and any(start <= position < end for start, end in conditions):
+                place = "condition"
+            else:
+                place = "term"
+            sites.append((position, match.end(), match.group(1), place))
+    return projects_all, tuple(sites)
