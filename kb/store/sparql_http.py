@@ -192,7 +192,10 @@ class SparqlHttpStore:
                 f"INSERT DATA {{ GRAPH <{SERVICE_GRAPH}> {{ {_GENERATION} {secrets.randbits(62) + 1} }} }}")
 
     def _post_update(self, text: str) -> None:
-        _read_all(self._send(self.update_url, {"update": text}, "*/*"))
+        # The update is the request's body ("update via POST directly", SPARQL 1.1 Protocol
+        # 2.2.2): a map's write is ~20 KB of N-Triples that form encoding would escape
+        # character by character (about 1.3 ms of the service's own time per write).
+        _read_all(self._send(self.update_url, text.encode("utf-8"), "*/*", content_type="application/sparql-update"))
 
     # -- reads ----------------------------------------------------------------------------
 
@@ -325,10 +328,13 @@ class SparqlHttpStore:
             fields["named-graph-uri"] = [str(g) for g in named_graphs]
         return fields
 
-    def _send(self, url: str, fields: dict, accept: str, *, timeout: float | None = None) -> _Response:
-        body = urlencode(fields, doseq=True).encode("utf-8")
+    def _send(self, url: str, fields: dict | bytes, accept: str, *, timeout: float | None = None,
+              content_type: str = "application/x-www-form-urlencoded") -> _Response:
+        """POST ``fields`` (form-encoded) or a ready body of ``content_type`` to ``url``."""
+        body = fields if isinstance(fields, bytes) else urlencode(fields, doseq=True).encode("utf-8")
         try:
-            response = self._pools[url].post(body, accept, self._timeout if timeout is None else timeout)
+            response = self._pools[url].post(body, accept, self._timeout if timeout is None else timeout,
+                                             content_type)
         except socket.timeout:
             raise _EngineTimeout(f"the store at {url} did not answer in time") from None
         except (OSError, http.client.HTTPException) as error:
@@ -382,8 +388,8 @@ class _Connections:
         self._idle: list[http.client.HTTPConnection] = []
         self._lock = threading.Lock()
 
-    def post(self, body: bytes, accept: str, timeout: float) -> _Response:
-        headers = {"Content-Type": "application/x-www-form-urlencoded", "Accept": accept}
+    def post(self, body: bytes, accept: str, timeout: float, content_type: str) -> _Response:
+        headers = {"Content-Type": content_type, "Accept": accept}
         with self._lock:
             connection = self._idle.pop() if self._idle else None
         for fresh in ((False, True) if connection is not None else (True,)):
