@@ -15,12 +15,16 @@ Run from the repository root (by hand, not by CI)::
    behind haproxy (deploy/haproxy.cfg): requests/s, median and p99 latency.
 
 3. At scale: ``benchmarks/scale_data.py`` writes ``--environments`` environments and
-   ``--maps`` map individuals (default 100,000 and 1,000,000) as N-Quads, ``oxigraph load``
-   bulk-loads them, and the demo environment and robot are imported beside them (with
-   their files). Then, through the service's own code on that server: the suitable-map
-   lookup (median of 200), a cached map request over HTTP (median of 200, one process),
-   and the first request for each of 5 new robot shapes (client time on loopback, an
-   upper bound of the server time), after one for a sixth shape has warmed the process.
+   ``--maps`` map individuals (default 100,000 and 1,000,000; whole graphs, as the service
+   writes them) as N-Quads in one file per core, ``oxigraph load --lenient`` bulk-loads
+   them in parallel and ``oxigraph optimize`` compacts the store (each step timed; the
+   loaded store is kept in ``--data`` for the next run). Each run serves a hard-linked
+   backup of it, with the demo environment and robot imported beside them (with their
+   files). Then, through the service's own code on that server: the suitable-map lookup
+   (median of 200), the first request of a fresh service process (gunicorn, one process;
+   a new shape), the first request for each of 5 further new robot shapes (client time on
+   loopback, an upper bound of the server time) and a cached map request over HTTP
+   (median of 200).
 
 The embedded comparison (the service on its own store against ``oxigraph serve`` on a
 copy) is ``benchmarks/sparql.py``.
@@ -167,14 +171,24 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
         files, quads = write(data / f"scale-{environments}-{maps}.nq", environments, maps,
                              Settings.load(environ={}).base_iri, parts=os.cpu_count() or 1)
         print(f"generated {quads} quads in {len(files)} files in {time.monotonic() - started:.0f} s", flush=True)
+        loading = location.with_name(location.name + ".loading")  # never taken for a loaded store
+        if loading.exists():
+            shutil.rmtree(loading)
         started = time.monotonic()
         # The files are read in parallel; --lenient skips the validation of text our own
         # exporter wrote (about 10% of the load time).
-        subprocess.run([str(OXIGRAPH), "load", "--lenient", "--location", str(location), "--file",
+        subprocess.run([str(OXIGRAPH), "load", "--lenient", "--location", str(loading), "--file",
                         *map(str, files)], check=True, capture_output=True)
         print(f"oxigraph load: {time.monotonic() - started:.0f} s", flush=True)
         for path in files:
             path.unlink()
+        # The bulk loader leaves hundreds of overlapping files that every lookup reads
+        # (the loader itself says to optimize before a read-heavy workload): compacted,
+        # a map graph's lookups cost a tenth (3.6 ms against 0.4 ms for an environment's maps).
+        started = time.monotonic()
+        subprocess.run([str(OXIGRAPH), "optimize", "--location", str(loading)], check=True, capture_output=True)
+        print(f"oxigraph optimize: {time.monotonic() - started:.0f} s", flush=True)
+        loading.rename(location)
     demo = data / "scale-demo"
     if not (demo / "export").exists():
         knowledge_base = KnowledgeBase(Settings.load({"data": str(demo / "data")}, environ={}))
@@ -215,9 +229,10 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
         knowledge_base.close()
         with running_server(shared, data / "scale-service.log", environment=env, gunicorn=True) as ours:
             target = ours.url.removeprefix("http://")
-            first = [_timed_request(target, uid) for uid, _, _ in shapes][1:]
+            warm_up, *first = [_timed_request(target, uid) for uid, _, _ in shapes]
             map_load(target, 1, 0.2)
             cached = [_timed_request(target, DEMO_ROBOT) for _ in range(200)]
+        print(f"first request of a fresh service process (a new shape too): {1000 * warm_up:.1f} ms")
         print(f"first request for a new robot shape: median {1000 * statistics.median(first):.1f} ms, "
               f"max {1000 * max(first):.1f} ms over {len(first)} shapes (goal < 250 ms)")
         print(f"cached map request: median {1000 * statistics.median(cached):.2f} ms (goal < 10 ms)")
