@@ -17,9 +17,10 @@ as real ones are (the files they name do not exist; each file's sha256 is a hash
 map id and role). Uids are ``env-NNNNNN`` and ``fleet-NNNN``. Layers repeat across
 environments, as they do when robots of a few shapes visit many buildings.
 
-The text is plain string formatting of per-graph templates (no RDF library per triple):
-about 1 s per 10,000 maps. ``--parts K`` writes K files (``OUT`` with ``-0``, ``-1``, ...
-before its suffix) that ``oxigraph load`` reads in parallel.
+The text is plain ``%``-formatting of per-graph templates (no RDF library per triple;
+``str.format`` took twice as long): about 6 s per 100,000 maps, where ``oxigraph load``
+takes about 100 s and ``oxigraph optimize`` 20 s. ``--parts K`` writes K files (``OUT``
+with ``-0``, ``-1``, ... before its suffix) that ``oxigraph load`` reads in parallel.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def _kind(lines: list[str]) -> str | None:
 
 
 def templates(graphs: dict[str, list[str]], base_iri: str) -> dict[str, str]:
-    """``str.format`` templates of the exported graphs, whole: ``environment`` (the
+    """``%``-format templates of the exported graphs, whole: ``environment`` (the
     environment's graph and its OctoMap revision's), ``robot`` (both graphs of a robot)
     and ``localization`` / ``navigation`` (one map each).
 
@@ -96,18 +97,17 @@ def templates(graphs: dict[str, list[str]], base_iri: str) -> dict[str, str]:
                  if "rdf-schema#label>" in line)
 
     def fill(lines: list[str], shas: dict[str, str], map_id: str | None = None) -> str:
-        text = "\n".join(lines) + "\n"
-        text = text.replace("{", "{{").replace("}", "}}")
+        text = ("\n".join(lines) + "\n").replace("%", "%%")
         for sha, field in shas.items():  # before the ids: 64 hex digits could hold 32 of them
-            text = text.replace(sha, "{" + field + "}")
+            text = text.replace(sha, f"%({field})s")
         if map_id is not None:
-            text = text.replace(map_id, "{map}")
-        text = text.replace(octomap_id, "{octomap}")
-        text = text.replace(f'"{label}"', '"{label}"')
-        text = text.replace(DEMO_ENVIRONMENT, "{uid}").replace(DEMO_ROBOT, "{robot}")
-        text = text.replace(robot_name, "{robot_name}")
+            text = text.replace(map_id, "%(map)s")
+        text = text.replace(octomap_id, "%(octomap)s")
+        text = text.replace(f'"{label}"', '"%(label)s"')
+        text = text.replace(DEMO_ENVIRONMENT, "%(uid)s").replace(DEMO_ROBOT, "%(robot)s")
+        text = text.replace(robot_name, "%(robot_name)s")
         return re.sub(r'"\d{4}-\d\d-\d\dT[^"]*"(\^\^<http://www.w3.org/2001/XMLSchema#dateTime>)',
-                      r'"{time}"\1', text)
+                      r'"%(time)s"\1', text)
 
     octomap_lines = graphs[by_kind["octomap"]]
     octomap_sha = {_SHA256.search(line).group(1): "octomap_sha" for line in octomap_lines if "#sha256>" in line}
@@ -124,9 +124,9 @@ def templates(graphs: dict[str, list[str]], base_iri: str) -> dict[str, str]:
         assert sorted(shas.values()) == sorted(f"sha_{role}" for role in _FILE_ROLES), shas
         text = fill(lines, shas, graph.rsplit("/", 1)[1])
         for predicate, field in (("minLayer", "min"), ("maxLayer", "max")):
-            text = re.sub(rf'(#{predicate}> )"-?\d+"', rf'\1"{{{field}}}"', text)
+            text = re.sub(rf'(#{predicate}> )"-?\d+"', rf'\1"%({field})s"', text)
         for predicate, field in (("minHeight", "min_z"), ("maxHeight", "max_z")):
-            text = re.sub(rf'(#{predicate}> )"[^"]*"\^\^<[^>]*>', rf'\1{{{field}}}', text)
+            text = re.sub(rf'(#{predicate}> )"[^"]*"\^\^<[^>]*>', rf'\1%({field})s', text)
         result[kind] = text
     return result
 
@@ -137,13 +137,18 @@ def _parts(out: Path, parts: int) -> list[Path]:
     return [out.with_name(f"{out.stem}-{index}{out.suffix}") for index in range(parts)]
 
 
+#: The first environment's time; the robots were registered the day before.
+_STARTED = datetime(2025, 1, 6, 8, 0, tzinfo=timezone.utc)
+
+
 def write(out: Path, environments: int, maps: int, base: str, *, robots: int = 1000,
           parts: int = 1) -> tuple[list[Path], int]:
-    """Write the synthetic N-Quads to ``out`` (or ``parts`` files beside it, environments
-    dealt round); return the files and the number of quads."""
+    """Write the synthetic N-Quads to ``out``, or to ``parts`` files beside it (environments
+    and robots dealt round); return the files and the number of quads."""
     with tempfile.TemporaryDirectory(prefix="roboearth-scale-data-") as scratch:
         graphs = demo_export(Path(scratch), base)
-    parts_text = templates(graphs, base)
+    text = templates(graphs, base)
+    lines = {name: template.count("\n") for name, template in text.items()}  # no value holds a line break
     resolution = 0.05  # the demo OctoMap's: heights of the layers below
     threshold = 0.5
     per_environment = max(1, maps // environments)
@@ -155,39 +160,37 @@ def write(out: Path, environments: int, maps: int, base: str, *, robots: int = 1
         high = low if kind == "localization" else low + 12
         plan.append((kind, low, high, binding_text(double(low * resolution)),
                      binding_text(double((high + 1) * resolution))))
-    started = datetime(2025, 1, 6, 8, 0, tzinfo=timezone.utc)
     files = _parts(out, parts)
     quads = 0
     with ExitStack() as stack:
         outputs = [stack.enter_context(path.open("w", encoding="utf-8")) for path in files]
         for number in range(robots):
             uid = f"fleet-{number:04d}"
-            text = parts_text["robot"].format(robot=uid, robot_name=uid.replace("-", "_"),
-                                              time=(started - timedelta(days=1, minutes=number)).isoformat(
-                                                  timespec="milliseconds"))
-            quads += text.count("\n")
-            outputs[number % parts].write(text)
+            outputs[number % parts].write(text["robot"] % {
+                "robot": uid, "robot_name": uid.replace("-", "_"),
+                "time": (_STARTED - timedelta(days=1, minutes=number)).isoformat(timespec="milliseconds")})
+            quads += lines["robot"]
         for number in range(environments):
             uid = f"env-{number:06d}"
             environment_iri = f"{base}environments/{uid}"
             octomap_sha = hashlib.sha256(f"octomap of {uid}".encode()).hexdigest()
             octomap = hashlib.sha256(f"octomap\0{octomap_sha}".encode()).hexdigest()[:32]
-            when = started + timedelta(minutes=number)
-            chunk = [parts_text["environment"].format(
-                uid=uid, octomap=octomap, octomap_sha=octomap_sha, label=f"Synthetic environment {number}",
-                time=when.isoformat(timespec="milliseconds"))]
+            when = _STARTED + timedelta(minutes=number)
+            chunk = [text["environment"] % {
+                "uid": uid, "octomap": octomap, "octomap_sha": octomap_sha,
+                "label": f"Synthetic environment {number}", "time": when.isoformat(timespec="milliseconds")}]
+            quads += lines["environment"]
             for index, (kind, low, high, min_z, max_z) in enumerate(plan):
                 map_id = generated_map_id(environment_iri, octomap_sha, kind, low, high, threshold)
                 robot = f"fleet-{(number * per_environment + index // 2) % robots:04d}"
-                shas = {f"sha_{role}": hashlib.sha256(f"{map_id}.{role}".encode()).hexdigest()
-                        for role in _FILE_ROLES}
-                chunk.append(parts_text[kind].format(
-                    uid=uid, octomap=octomap, map=map_id, robot=robot, robot_name=robot.replace("-", "_"),
-                    min=low, max=high, min_z=min_z, max_z=max_z,
-                    time=(when + (index + 1) * _MAP_INTERVAL).isoformat(timespec="milliseconds"), **shas))
-            text = "".join(chunk)
-            quads += text.count("\n")
-            outputs[number % parts].write(text)
+                fields = {f"sha_{role}": hashlib.sha256(f"{map_id}.{role}".encode()).hexdigest()
+                          for role in _FILE_ROLES}
+                fields.update(uid=uid, octomap=octomap, map=map_id, robot=robot,
+                              robot_name=robot.replace("-", "_"), min=low, max=high, min_z=min_z, max_z=max_z,
+                              time=(when + (index + 1) * _MAP_INTERVAL).isoformat(timespec="milliseconds"))
+                chunk.append(text[kind] % fields)
+                quads += lines[kind]
+            outputs[number % parts].write("".join(chunk))
     return files, quads
 
 
