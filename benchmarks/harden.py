@@ -5,7 +5,7 @@ Run from the repository root (by hand, not by CI)::
     python benchmarks/harden.py [--runs 3] [--requests 100] [--clients 12]
 
 Seeds the demo environment and robot and generates their maps, then serves the data
-with gunicorn (``-w 1 --threads 8``, how README runs production, default settings). For
+with the production server (granian serving server.asgi, one process, how README runs production, default settings). For
 each load below, ``--runs`` times: ``--requests`` GETs of ``/healthz`` and of the
 localization map's PGM, one after the other from one client, and the median latency of
 each. Printed per run, then the median of the runs and its ratio to the same request
@@ -155,7 +155,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         data = Path(scratch) / "data"
         map_download = seed(data)
-        with running_server(data, Path(scratch) / "gunicorn.log", gunicorn=True) as server:
+        with running_server(data, Path(scratch) / "server.log", production=True) as server:
             host, port = server.url.removeprefix("http://").rsplit(":", 1)
             bench = Bench(host, int(port), data, map_download, arguments.clients)
             medians(bench, 10)  # warm

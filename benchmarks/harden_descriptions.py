@@ -1,6 +1,6 @@
 """Figures of issue 11's description side. Run by hand: python benchmarks/harden_descriptions.py
 
-Against gunicorn (one process, 8 threads, as README says production runs) on loopback:
+Against the production server (granian serving server.asgi, one process, as README says) on loopback:
 
 - /healthz and a map download: median latency with no other load (the peer), while 4
   clients loop hostile uploads refused at the limits (the 500-link chain URDF, 100,000
@@ -8,7 +8,7 @@ Against gunicorn (one process, 8 threads, as README says production runs) on loo
   loop the 500-link chain into the reasoner (each stopped in its child at the time or
   memory limit); each printed with its ratio to the peer;
 - the 500-link chain URDF: time until it is refused (median of 5), and the peak resident
-  memory of the server process (gunicorn's worker: the children are not in it) over the
+  memory of the server process (granian's worker: the children are not in it) over the
   whole run, the hostile cases included;
 - registering KnowRob's PR2.owl over HTTP (POST /api/robots, median of 5), against the
   same reading and reasoning done in the calling process, and (``--peer-tree DIR``) against
@@ -76,7 +76,7 @@ def latencies(server, download: str) -> dict[str, float]:
 
 
 class Peak:
-    """The peak resident memory of the server process (gunicorn's worker) while the block runs."""
+    """The peak resident memory of the server process (granian's worker) while the block runs."""
 
     def __init__(self, server) -> None:
         self.app = app_process(server)
@@ -128,7 +128,7 @@ class Hostile:
 
 
 def app_process(server) -> int:
-    """gunicorn's worker: the one child of the arbiter that is not a forkserver child."""
+    """granian's worker: the one child of its main process that is not a forkserver child."""
     children = [pid for pid in descendants(server.pid) if parent(pid) == server.pid]
     return children[0]
 
@@ -162,7 +162,7 @@ def main() -> None:
     peaks = []
     with tempfile.TemporaryDirectory() as folder:
         token, download = seed_demo_data(Path(folder) / "data")
-        with running_server(Path(folder) / "data", Path(folder) / "gunicorn.log", gunicorn=True) as server, \
+        with running_server(Path(folder) / "data", Path(folder) / "server.log", production=True) as server, \
                 Peak(server) as memory:
             latencies(server, download)  # warm up
             idle_rss = rss_mib(memory.app)
@@ -183,7 +183,7 @@ def main() -> None:
             laser, box = answer["laser"]["height"], answer["bounding_box"]
             after_rss = rss_mib(memory.app)
         peaks.append(memory.peak)
-        with running_server(Path(folder) / "data", Path(folder) / "uncapped.log", gunicorn=True,
+        with running_server(Path(folder) / "data", Path(folder) / "uncapped.log", production=True,
                             environment=UNCAPPED) as server, Peak(server) as memory:
             latencies(server, download)
             uncapped_peer = latencies(server, download)
@@ -209,7 +209,7 @@ def main() -> None:
     print(f"  outcomes of the hostile uploads: refused {refusals}; reasoned {reasoned}")
     print(f"500-link chain URDF: refused ({code}) in {statistics.median(refused) * 1000:.1f} ms (median of {RUNS}); "
           f"with the chain caps lifted, stopped in its child ({stopped_code}) after {stopped:.2f} s")
-    print(f"server process (gunicorn worker) resident memory: {idle_rss:.0f} MiB idle; peak {max(hostile_peaks):.0f} "
+    print(f"server process (granian worker) resident memory: {idle_rss:.0f} MiB idle; peak {max(hostile_peaks):.0f} "
           f"MiB while the hostile uploads ran (goal < 300 MB); {after_rss:.0f} MiB after 5 PR2s were stored too; "
           f"peak {max(peaks):.0f} MiB over the whole run")
     in_process = pr2_in_process()
@@ -237,7 +237,8 @@ def register_pr2s(server, token: str) -> tuple[list[float], dict]:
 
 
 def pr2_over_http(tree: str) -> float:
-    """PR2.owl registration over HTTP by a gunicorn serving another tree's code (main's, say)."""
+    """PR2.owl registration over HTTP by granian serving another tree's code (main's, say;
+    as WSGI, ``server:create_app``, which every tree has)."""
     root = str(Path(tree).resolve())
     with tempfile.TemporaryDirectory() as folder:
         token, _ = seed_demo_data(Path(folder) / "data")
@@ -247,9 +248,9 @@ def pr2_over_http(tree: str) -> float:
         environment = {**os.environ, "PYTHONPATH": root, "PYTHONDONTWRITEBYTECODE": "1",
                        "NUMBA_CACHE_DIR": str(Path(folder) / "numba"), "ROBOEARTH_DATA": str(Path(folder) / "data")}
         with (Path(folder) / "peer.log").open("wb") as log:
-            process = subprocess.Popen([sys.executable, "-m", "gunicorn", "--workers", "1", "--threads", "8",
-                                        "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
-                                        "server:create_app()"], cwd=root, env=environment, stdout=log,
+            process = subprocess.Popen([sys.executable, "-m", "granian", "--interface", "wsgi", "--factory",
+                                        "--blocking-threads", "8", "--host", "127.0.0.1", "--port", str(port),
+                                        "server:create_app"], cwd=root, env=environment, stdout=log,
                                        stderr=subprocess.STDOUT)
             try:
                 server = LiveServer(f"http://127.0.0.1:{port}", process)

@@ -6,7 +6,7 @@ Run from the repository root (by hand, not by CI)::
     python benchmarks/scale.py [--runs 3] [--seconds 10] [--clients 8] [--data DIR]
 
 1. The 10,000 maps of ``benchmarks/sparql.py`` are copied (``oxigraph backup``) to a store
-   that ``oxigraph serve`` serves; the service (gunicorn, one process, 8 threads) runs on
+   that ``oxigraph serve`` serves; the service (granian, one process) runs on
    it with ``ROBOEARTH_STORE``. The same client (``--clients`` keep-alive threads, the
    short SELECT of ``benchmarks/sparql.py``) loads the service's /sparql and the engine's
    /query, alternately, ``--runs`` times: requests/s and median latency, and the ratio.
@@ -70,8 +70,8 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
     try:
         env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
                "ROBOEARTH_QUERY_WORKERS": "0"}
-        with running_server(data / "remote-data", data / "gunicorn-remote.log", environment=env,
-                            gunicorn=True, workers=workers) as ours:
+        with running_server(data / "remote-data", data / "server-remote.log", environment=env,
+                            production=True, workers=workers) as ours:
             figures = compare({"service": (ours.url.removeprefix("http://"), "/sparql"),
                                "engine": (host, "/query")}, runs, clients, seconds)
     finally:
@@ -125,8 +125,8 @@ def cached_maps(data: Path, runs: int, seconds: float, clients: int) -> None:
                                                       "store_update": env["ROBOEARTH_STORE_UPDATE"]}, environ={}))
         seed_demo(knowledge_base)
         knowledge_base.close()
-        with running_server(shared, data / "one.log", environment=env, gunicorn=True) as one, \
-                running_server(shared, data / "two.log", environment=env, gunicorn=True) as two:
+        with running_server(shared, data / "one.log", environment=env, production=True) as one, \
+                running_server(shared, data / "two.log", environment=env, production=True) as two:
             port = free_port()
             proxy_env = {**os.environ, "ROBOEARTH_PROXY_BIND": f"127.0.0.1:{port}",
                          "ROBOEARTH_BACKEND_1": one.url.removeprefix("http://"),
@@ -208,7 +208,7 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
         print(f"suitable-map lookup, {environments} environments and {maps} maps: median "
               f"{1000 * statistics.median(timings):.2f} ms (goal < 5 ms)", flush=True)
         knowledge_base.close()
-        with running_server(shared, data / "scale-service.log", environment=env, gunicorn=True) as ours:
+        with running_server(shared, data / "scale-service.log", environment=env, production=True) as ours:
             target = ours.url.removeprefix("http://")
             first = [_timed_request(target, uid) for uid, _, _ in shapes][1:]
             map_load(target, 1, 0.2)

@@ -4,7 +4,7 @@ Prints, each the median of 5 runs:
 - the first request for the PR2 on geb079.bt (both maps generated), in server time;
 - the suitable-map lookup with 10 and with 10,000 stored maps (it must stay flat);
 - cached map requests over HTTP on loopback, 8 concurrent clients for 20 s (wrk
-  against gunicorn's gthread worker, one process, 8 threads, as README says to run
+  against the production server (granian serving server.asgi, one process), as README says to run
   production): requests/s and median latency.
 """
 
@@ -102,8 +102,8 @@ def cached_http(seconds: int) -> tuple[float, float]:
         knowledge_base.close()
         port = 5871
         server = subprocess.Popen(
-            [sys.executable, "-m", "gunicorn", "-w", "1", "--threads", "8", "-b", f"127.0.0.1:{port}",
-             "--log-level", "warning", "server:create_app()"],
+            [sys.executable, "-m", "granian", "--interface", "asgi", "--factory", "--host", "127.0.0.1",
+             "--port", str(port), "--log-level", "warning", "server.asgi:create_asgi_app"],
             cwd=REPOSITORY, env={**os.environ, "ROBOEARTH_DATA": folder})
         try:
             _wait(f"http://127.0.0.1:{port}/healthz")

@@ -8,8 +8,8 @@ Run from the repository root (by hand, not by CI)::
    does) and copies the store for the peer with ``oxigraph backup``.
 2. Throughput: ``--clients`` threads on 127.0.0.1, each with one keep-alive connection,
    send a short SELECT (one map's graph, a different map each time) for ``--seconds``
-   to our endpoint (gunicorn, one process, 8 threads: how README runs production, with
-   the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
+   to our endpoint (granian serving server.asgi, one process: how README runs
+   production, with the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
    ``--runs`` times. Prints answers/s and median latency of each, and the ratio of the
    medians.
    Each client thread sends from its own loopback address (one client each); an answer
@@ -191,7 +191,7 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
                                 stdout=log, stderr=subprocess.STDOUT)
         try:
             wait_until_up(f"http://127.0.0.1:{oxigraph_port}/query?query=ASK%7B%7D", peer)
-            with running_server(data, data / "gunicorn.log", gunicorn=True) as ours:
+            with running_server(data, data / "server.log", production=True) as ours:
                 figures = compare({"ours": (ours.url.removeprefix("http://"), "/sparql"),
                                    "oxigraph": (f"127.0.0.1:{oxigraph_port}", "/query")},
                                   runs, clients, seconds)
@@ -225,7 +225,7 @@ def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
 def runaway(data: Path) -> None:
     limit = 2.0
     environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(limit)}
-    with running_server(data, data / "gunicorn-runaway.log", gunicorn=True, environment=environment) as ours:
+    with running_server(data, data / "server-runaway.log", production=True, environment=environment) as ours:
         host, port = ours.url.removeprefix("http://").rsplit(":", 1)
 
         def get(path: str) -> tuple[int, float]:
@@ -243,7 +243,7 @@ def runaway(data: Path) -> None:
         for _ in range(8):
             get(short)
         time.sleep(1.5)  # every worker has finished starting
-        (app,) = _children(ours.pid)  # gunicorn's worker, which holds the knowledge base
+        (app,) = _children(ours.pid)  # granian's worker, which holds the knowledge base
         memory_before = rss_mib(app), sum(rss_mib(pid) for pid in query_workers(app))
         outcome = {}
         thread = threading.Thread(target=lambda: outcome.update(

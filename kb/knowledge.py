@@ -3,6 +3,7 @@ the named queries. The command line, the API and the web pages all call it."""
 
 from __future__ import annotations
 
+import asyncio
 import threading
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -12,12 +13,19 @@ from kb.blobs import open_blob_store
 from kb.errors import BadInput, NotFound, RoboEarthError
 from kb.identifiers import UID_PATTERN, check_uid
 from kb.locks import SharedLock
+from kb.settings import Settings
 from kb.sparql.admission import Admission
 from kb.sparql.named import NamedQuery, load_named_queries
+from kb.sparql.results import Answer, Negotiated, negotiate
 from kb.sparql.workers import QueryJob, QueryWorkerPool
-from kb.sparql.results import Answer, negotiate
-from kb.settings import Settings
-from kb.store import Binding, GraphStore, OxigraphStore, QueryResult, Triple, decode_answer
+from kb.store import (
+    Binding,
+    GraphStore,
+    OxigraphStore,
+    QueryResult,
+    Triple,
+    decode_answer,
+)
 from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 
@@ -196,13 +204,7 @@ class KnowledgeBase:
         StoreUnavailable
             The store failed (even after reopening a read-only handle once).
         """
-        if not isinstance(text, str) or not text.strip():
-            raise BadInput("the query is empty", code="empty_query")
-        formats = negotiate(accept, format_hints)
-        # Relative IRIs resolve against the service's base (Protocol: "MAY be the endpoint").
-        limits = {"row_limit": self.settings.query_row_limit,
-                  "time_limit": self.settings.query_time_limit,
-                  "base_iri": self.settings.base_iri}
+        formats, limits = self._public_limits(text, accept, format_hints)
         if isinstance(self.store, SparqlHttpStore) and self._admission is not None:
             with self._admission.admitted():  # the store's clock starts inside
                 return self.store.answer(text, formats=formats, default_graphs=default_graphs,
@@ -211,11 +213,51 @@ class KnowledgeBase:
         if workers is None:
             return self.store.answer(text, formats=formats, default_graphs=default_graphs,
                                      named_graphs=named_graphs, **limits)
-        return workers.answer(QueryJob(
+        return workers.answer(self._query_job(text, formats, limits, default_graphs, named_graphs))
+
+    async def public_answer_async(self, text: str, *, accept: str | None = None,
+                                  format_hints: Iterable[str] = (),
+                                  default_graphs: Sequence[str] | None = None,
+                                  named_graphs: Sequence[str] | None = None) -> Answer:
+        """:meth:`public_answer` for a coroutine of the server's event loop (``server.asgi``):
+        the same checks, limits, admission and errors. On the on-disk store the query
+        waits for its place and its worker's answer in the loop, holding no thread; on a
+        remote store, or in-thread (the in-memory store), the store's own call runs in the
+        loop's default executor once the query has its place.
+        """
+        formats, limits = self._public_limits(text, accept, format_hints)
+        loop = asyncio.get_running_loop()
+
+        def in_thread() -> Answer:
+            return self.store.answer(text, formats=formats, default_graphs=default_graphs,
+                                     named_graphs=named_graphs, **limits)
+
+        if isinstance(self.store, SparqlHttpStore) and self._admission is not None:
+            async with self._admission.admitted_async():  # the store's clock starts inside
+                return await loop.run_in_executor(None, in_thread)
+        workers = self._worker_pool()
+        if workers is None:
+            return await loop.run_in_executor(None, in_thread)
+        return await workers.answer_async(self._query_job(text, formats, limits, default_graphs, named_graphs))
+
+    def _public_limits(self, text: str, accept: str | None,
+                       format_hints: Iterable[str]) -> tuple[Negotiated, dict]:
+        """The formats a public query is answered in, and its limits."""
+        if not isinstance(text, str) or not text.strip():
+            raise BadInput("the query is empty", code="empty_query")
+        formats = negotiate(accept, format_hints)
+        # Relative IRIs resolve against the service's base (Protocol: "MAY be the endpoint").
+        return formats, {"row_limit": self.settings.query_row_limit,
+                         "time_limit": self.settings.query_time_limit,
+                         "base_iri": self.settings.base_iri}
+
+    def _query_job(self, text: str, formats: Negotiated, limits: dict,
+                   default_graphs: Sequence[str] | None, named_graphs: Sequence[str] | None) -> QueryJob:
+        return QueryJob(
             text=text, formats=formats,
             default_graphs=None if default_graphs is None else tuple(default_graphs),
             named_graphs=None if named_graphs is None else tuple(named_graphs),
-            generation=self.store.generation_for_readers(), **limits))
+            generation=self.store.generation_for_readers(), **limits)
 
     def _worker_pool(self) -> QueryWorkerPool | None:
         """The query workers, started on first use; ``None`` when queries run in-thread."""

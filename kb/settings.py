@@ -131,14 +131,18 @@ SETTINGS: tuple[Setting, ...] = (
             "MiB by which one query may grow its worker's resident memory (over what the "
             "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "
             "limit.", _non_negative_int),
-    Setting("query_queue", 2,
+    Setting("query_queue", 16,
             "Public SPARQL queries that may wait for a busy query worker; one more is refused "
-            "at once with 503 and Retry-After. Each waiting query holds a server thread: keep "
-            "query_workers + query_queue below the server's threads (gunicorn --threads), so "
-            "that health checks, downloads and pages always find one.", _non_negative_int),
+            "at once with 503 and Retry-After. Under the production server (server.asgi) a "
+            "query waiting on /sparql holds no thread; one from the query page holds one of "
+            "web_threads (each client may hold query_client_share of the queue).",
+            _non_negative_int),
     Setting("query_client_share", 0.5,
             "Fraction of the query workers, and of the queue's places, that one client (a "
             "write token, else an address) may hold at once (at least one of each).", _share),
+    Setting("web_threads", 32,
+            "Threads that serve the pages and the API (everything but /sparql queries) under "
+            "the production server, server.asgi.", _positive_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("description_max_xml_depth", 64,

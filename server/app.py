@@ -29,14 +29,16 @@ def current_kb() -> KnowledgeBase:
     return current_app.extensions[_EXTENSION]
 
 
-def _client_name() -> str:
-    authorization = request.headers.get("Authorization")
+def client_name(knowledge_base: KnowledgeBase, authorization: str | None, address: str | None) -> str:
+    """Who sends a request, for the per-client share of public queries: by write token
+    when it carries a valid one, else by address. An invalid token names nobody, or a
+    client could be a new one with every request."""
     if authorization:
         try:
-            return "token:" + current_kb().tokens.authenticate(authorization)
+            return "token:" + knowledge_base.tokens.authenticate(authorization)
         except (Unauthorized, Forbidden):
             pass
-    return f"address:{request.remote_addr}"
+    return f"address:{address}"
 
 
 def create_app(config: Mapping[str, Any] | None = None) -> Flask:
@@ -56,13 +58,15 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     knowledge_base = ready if ready is not None else KnowledgeBase(Settings.load(setting_values))
     if ready is None:
         # A knowledge base made here is this process's to close: flush the store and end
-        # the query workers when the server exits (gunicorn's worker, `roboearth serve`).
+        # the query workers when the server exits (granian's worker, `roboearth serve`).
         atexit.register(knowledge_base.close)
         # Uploaded descriptions are read in children of a forkserver: start it now, so that
         # the first upload does not wait for its imports.
         knowledge_base.component(description_runner).warm()
-    # Werkzeug refuses bodies over this before a view reads them (answered as 413).
-    app.config.setdefault("MAX_CONTENT_LENGTH", knowledge_base.settings.max_upload_bytes + 64 * 1024)
+    # Werkzeug refuses bodies over this before a view reads them (answered as 413). Flask's
+    # own defaults hold the key (as None), so setdefault would leave every body unbounded.
+    if "MAX_CONTENT_LENGTH" not in flask_keys:
+        app.config["MAX_CONTENT_LENGTH"] = knowledge_base.settings.max_upload_bytes + 64 * 1024
     init_knowledge_base(app, knowledge_base)
     if ready is None:
         from kb.service.background import background_work
@@ -83,10 +87,9 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     @app.before_request
     def name_the_client():
-        # Public queries are shared out per client (kb.sparql.workers): by write token when
-        # the request carries a valid one, else by address. An invalid token names nobody,
-        # or a client could be a new one with every request.
-        QUERY_CLIENT.set(_client_name())
+        # Public queries are shared out per client (kb.sparql.admission).
+        QUERY_CLIENT.set(client_name(current_kb(), request.headers.get("Authorization"),
+                                     request.remote_addr))
 
     @app.get("/openapi.json")
     def openapi():

@@ -21,14 +21,18 @@ def error_response(status: int, code: str, message: str, details: object = None)
     return response
 
 
+def error_headers(error: RoboEarthError) -> dict[str, str]:
+    """The headers an error's answer carries besides its JSON body (``Retry-After``)."""
+    retry_after = getattr(error, "retry_after", None)
+    return {} if retry_after is None else {"Retry-After": str(max(1, round(retry_after)))}
+
+
 def register_error_handlers(app: Flask) -> None:
     @app.errorhandler(RoboEarthError)
     def knowledge_base_error(error: RoboEarthError):
         response = jsonify(error.to_json())
         response.status_code = error.status
-        retry_after = getattr(error, "retry_after", None)
-        if retry_after is not None:
-            response.headers["Retry-After"] = str(max(1, round(retry_after)))
+        response.headers.update(error_headers(error))
         return response
 
     @app.errorhandler(HTTPException)

@@ -1,13 +1,16 @@
 """The SPARQL endpoint (SPARQL 1.1 Protocol, queries only) and the list of named queries.
 
 This module only reads the protocol's request forms; running, limiting and serialising
-the query is :meth:`kb.knowledge.KnowledgeBase.public_answer`'s job.
+the query is :meth:`kb.knowledge.KnowledgeBase.public_answer`'s job. Under the production
+server the same requests are answered by ``server.asgi`` on its event loop, with this
+module's :func:`read_query_request`, :func:`browser_asking` and :func:`answer_headers`.
 """
 
 from __future__ import annotations
 
 from flask import Blueprint, Response, jsonify, redirect, request, url_for
 from werkzeug.datastructures import MultiDict
+from werkzeug.wrappers import Request
 
 from kb.errors import BadInput, UnsupportedMediaType
 from server.app import current_kb
@@ -31,25 +34,32 @@ def endpoint():
 
     Flask answers other methods with 405 and an ``Allow`` header.
     """
-    parameters, text = _read_request()
-    if request.method == "GET" and _browser_asking(parameters):
+    parameters, text = read_query_request(request)
+    if request.method == "GET" and browser_asking(request, parameters):
         # A person who opened a query URL gets the query page with the answer as a table.
         return redirect(url_for("ui.query", query=text), code=303)
-    answer = current_kb().public_answer(
-        text,
-        accept=request.headers.get("Accept"),
-        format_hints=[value for name in _FORMAT_PARAMETERS for value in parameters.getlist(name)],
-        default_graphs=parameters.getlist("default-graph-uri") or None,
-        named_graphs=parameters.getlist("named-graph-uri") or None)
+    answer = current_kb().public_answer(text, accept=request.headers.get("Accept"),
+                                        **query_options(parameters))
+    return Response(answer.body, status=200, headers=answer_headers(answer))
+
+
+def query_options(parameters: MultiDict) -> dict:
+    """The protocol's parameters besides the query, as
+    :meth:`kb.knowledge.KnowledgeBase.public_answer` takes them."""
+    return {"format_hints": [value for name in _FORMAT_PARAMETERS for value in parameters.getlist(name)],
+            "default_graphs": parameters.getlist("default-graph-uri") or None,
+            "named_graphs": parameters.getlist("named-graph-uri") or None}
+
+
+def answer_headers(answer) -> list[tuple[str, str]]:
+    """The headers of a 200 that carries ``answer`` (a :class:`kb.sparql.results.Answer`)."""
     content_type = answer.media_type
     if content_type.startswith("text/"):
         content_type += "; charset=utf-8"
-    response = Response(answer.body, status=200, content_type=content_type)
-    response.vary.add("Accept")
-    return response
+    return [("Content-Type", content_type), ("Vary", "Accept")]
 
 
-def _browser_asking(parameters: MultiDict) -> bool:
+def browser_asking(request: Request, parameters: MultiDict) -> bool:
     """True when the client names HTML first (a browser) and no format parameter."""
     accept = request.headers.get("Accept", "")
     if "text/html" not in accept:  # every SPARQL client: answered without parsing anything
@@ -59,8 +69,9 @@ def _browser_asking(parameters: MultiDict) -> bool:
     return request.accept_mimetypes.best == "text/html"
 
 
-def _read_request() -> tuple[MultiDict, str]:
-    """The request's parameters and its one query text.
+def read_query_request(request: Request) -> tuple[MultiDict, str]:
+    """The request's parameters and its one query text (``request``: Flask's, or the
+    one ``server.asgi`` builds).
 
     Raises
     ------

@@ -1,7 +1,7 @@
 """A real server on loopback, as a subprocess, and the /proc figures the tests read from it.
 
-``roboearth serve`` (werkzeug, threads) or gunicorn with one process and threads, the way
-README says production runs. The server closes its knowledge base when it is stopped, so
+``roboearth serve`` (werkzeug, threads) or granian serving ``server.asgi`` (one process by
+default), the way README says production runs. The server closes its knowledge base when it is stopped, so
 its query workers end with it; :func:`running_server` checks that they did.
 """
 
@@ -41,16 +41,19 @@ def free_port() -> int:
 
 @contextmanager
 def running_server(data_dir: Path, log_path: Path, *, environment: Mapping[str, str] | None = None,
-                   gunicorn: bool = False, threads: int = 8,
-                   workers: int = 1) -> Iterator[LiveServer]:
-    """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers."""
+                   production: bool = False, workers: int = 1) -> Iterator[LiveServer]:
+    """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers.
+
+    ``production``: granian with ``workers`` processes, as README's "Running in
+    production" starts it; else ``roboearth serve``.
+    """
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "ROBOEARTH_DATA": str(data_dir),
            **(environment or {})}
-    if gunicorn:
-        command = [sys.executable, "-m", "gunicorn", "--workers", str(workers), "--threads", str(threads),
-                   "--worker-class", "gthread", "--bind", f"127.0.0.1:{port}",
-                   "--graceful-timeout", "5", "server:create_app()"]
+    if production:
+        command = [sys.executable, "-m", "granian", "--interface", "asgi", "--factory",
+                   "--workers", str(workers), "--host", "127.0.0.1", "--port", str(port),
+                   "--workers-kill-timeout", "5", "server.asgi:create_asgi_app"]
     else:
         command = [sys.executable, "-c", LAUNCHER, "serve", "--data", str(data_dir), "--port", str(port)]
     with log_path.open("wb") as log:
@@ -91,7 +94,7 @@ def wait_until_up(url: str, process: subprocess.Popen, timeout: float = 30.0) ->
 
 
 def descendants(pid: int) -> list[int]:
-    """The processes whose parent chain leads to ``pid`` (gunicorn's worker, query workers)."""
+    """The processes whose parent chain leads to ``pid`` (the server's worker process, query workers)."""
     parents: dict[int, int] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():

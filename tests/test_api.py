@@ -350,3 +350,20 @@ def test_a_new_octomap_revision_becomes_current_and_map_requests_follow_it(stock
     refused = stocked.post("/api/environments/nowhere/octomaps", headers=auth, content_type="multipart/form-data",
                            data={"octomap": (io.BytesIO(room_with_pillar()), "room.bt")})
     assert refused.status_code == 404 and refused.get_json()["error"]["code"] == "not_found"
+
+
+def test_a_body_over_the_limit_is_refused_before_any_view_reads_it(tmp_path):
+    # Flask's defaults hold MAX_CONTENT_LENGTH (as None): the limit must be set, not
+    # defaulted, or werkzeug reads any body. /sparql reads a direct POST's body itself.
+    from kb.knowledge import KnowledgeBase
+    from kb.settings import Settings
+    from server.app import create_app
+
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path), "max_upload_bytes": 1000}, environ={}),
+                                   in_memory=True)
+    app = create_app({"KNOWLEDGE_BASE": knowledge_base})
+    assert app.config["MAX_CONTENT_LENGTH"] == 1000 + 64 * 1024
+    body = "ASK {}" + " " * (2 * app.config["MAX_CONTENT_LENGTH"])
+    response = app.test_client().post("/sparql", data=body, headers={"Content-Type": "application/sparql-query"})
+    assert response.status_code == 413
+    assert response.get_json()["error"]["code"] == "payload_too_large"

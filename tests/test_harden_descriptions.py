@@ -1,7 +1,7 @@
 """Issue 11's attacks with descriptions, over a real server on loopback: each is refused at
 its limit, the reasoning runs in a child the server kills, and the service stays responsive.
 
-One gunicorn server (``-w 1 --threads 8``, as README says production runs) with the default
+One production server (granian serving ``server.asgi``, one process, as README says production runs) with the default
 limits; one ``roboearth serve`` with the chain caps lifted, so that the 500-link chain
 reaches the reasoner and only the child process's time and memory limits stop it.
 """
@@ -34,7 +34,7 @@ TIME_LIMIT = 4
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("harden")
     token, download = seed_demo_data(root / "data")
-    with running_server(root / "data", root / "gunicorn.log", gunicorn=True) as live:
+    with running_server(root / "data", root / "server.log", production=True) as live:
         live.token, live.download = token, download
         yield live
 

@@ -111,8 +111,8 @@ def test_two_processes_share_the_store_the_tokens_and_fresh_answers(remote, prox
     data = tmp_path / "data"
     env = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
            "ROBOEARTH_QUERY_WORKERS": "0"}
-    with running_server(data, tmp_path / "one.log", environment=env, gunicorn=True) as one, \
-            running_server(data, tmp_path / "two.log", environment=env, gunicorn=True) as two:
+    with running_server(data, tmp_path / "one.log", environment=env, production=True) as one, \
+            running_server(data, tmp_path / "two.log", environment=env, production=True) as two:
         # A token made after both started works on both: they read the same token file.
         token = TokenRegistry(data).create("fleet")
         status, body = upload(one.url + "/api/environments", {"uid": "ward", "label": "Ward"},
@@ -224,8 +224,8 @@ def test_an_event_stream_on_one_process_hears_a_write_through_the_other(remote, 
     data = tmp_path / "data"
     env = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
            "ROBOEARTH_QUERY_WORKERS": "0", "ROBOEARTH_SSE_MAX_SECONDS": "30"}
-    with running_server(data, tmp_path / "one.log", environment=env, gunicorn=True) as one, \
-            running_server(data, tmp_path / "two.log", environment=env, gunicorn=True) as two:
+    with running_server(data, tmp_path / "one.log", environment=env, production=True) as one, \
+            running_server(data, tmp_path / "two.log", environment=env, production=True) as two:
         token = TokenRegistry(data).create("fleet")
         status, body = upload(one.url + "/api/environments", {"uid": "ward", "label": "Ward"},
                               {"octomap": ("ward.bt", demo_octomap_bytes())}, token)

@@ -1,6 +1,6 @@
 """Runaway queries are really stopped, and the server stays responsive while they run.
 
-Against gunicorn with one process and threads (how README says production runs), over
+Against granian serving server.asgi with one process (how README says production runs), over
 200,000 stored triples, with a 2 s time limit: the issue's example aggregate (about 40 s
 uncut here) is answered with an error within the limit + 1 s; meanwhile a short query
 (from another client), a map download and /healthz answer within 100 ms; afterwards the
@@ -23,7 +23,7 @@ import urllib.request
 import pytest
 from rdflib import Literal, URIRef
 
-from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError
+from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, ServiceBusy
 from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.knowledge import KnowledgeBase
 from kb.sparql.workers import QueryJob, QueryWorkerPool
@@ -63,9 +63,10 @@ def server(tmp_path_factory):
         answer = map_service(knowledge_base).request(MapRequest(environment=DEMO_ENVIRONMENT, robot=DEMO_ROBOT))
     finally:
         knowledge_base.close()
-    environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "2"}
-    with running_server(root / "data", root / "gunicorn.log", environment=environment,
-                        gunicorn=True) as live:
+    environment = {"ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "2",
+                   "ROBOEARTH_QUERY_QUEUE": "2"}
+    with running_server(root / "data", root / "server.log", environment=environment,
+                        production=True) as live:
         live.map_download = next(entry["links"]["pgm"] for entry in answer["maps"]
                                  if entry["kind"] == "localization")
         yield live
@@ -96,7 +97,7 @@ def _query_url(server, text: str) -> str:
 
 
 def _app_process(server) -> int:
-    """gunicorn's worker: the process that holds the knowledge base."""
+    """granian's worker: the process that holds the knowledge base."""
     (app,) = [pid for pid in descendants(server.pid) if _parent(pid) == server.pid]
     return app
 
@@ -225,8 +226,8 @@ def remote_server(tmp_path_factory, engine_servers):
     environment = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
                    "ROBOEARTH_QUERY_TIME_LIMIT": str(TIME_LIMIT), "ROBOEARTH_QUERY_WORKERS": "1",
                    "ROBOEARTH_QUERY_QUEUE": "3"}
-    with running_server(root / "data", root / "gunicorn.log", environment=environment,
-                        gunicorn=True) as live:
+    with running_server(root / "data", root / "server.log", environment=environment,
+                        production=True) as live:
         yield live
 
 
@@ -330,5 +331,91 @@ def test_a_query_that_hoards_memory_is_stopped(tmp_path):
         assert raised.value.code == "query_memory_limit" and raised.value.status == 503
         assert time.monotonic() - started < 10
         assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
+    finally:
+        knowledge_base.close()
+
+
+# -- the event loop's path (server.asgi) through the same pool and gate -------------------
+
+def test_on_the_event_loop_a_runaway_is_killed_and_threads_and_coroutines_share_one_queue(tmp_path):
+    import asyncio
+
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 1.0, "query_workers": 1,
+         "query_queue": 2, "query_client_share": 1.0}, environ={}))
+    try:
+        async def scenario():
+            assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+            pool = knowledge_base._worker_pool()
+            (first,) = pool.worker_pids()
+            runaway = asyncio.create_task(knowledge_base.public_answer_async(ENDLESS))
+            await asyncio.sleep(0.3)  # it holds the one worker
+            loop = asyncio.get_running_loop()
+            # A thread's query and a coroutine's wait in the same queue; a third is refused.
+            in_thread = loop.run_in_executor(None, lambda: knowledge_base.public_answer("ASK {}"))
+            await asyncio.sleep(0.2)
+            waiting = asyncio.create_task(knowledge_base.public_answer_async("ASK {}"))
+            await asyncio.sleep(0.2)
+            with pytest.raises(ServiceBusy) as refused:
+                await knowledge_base.public_answer_async("ASK {}")
+            assert refused.value.code == "query_queue_full"
+            assert not runaway.done() and not waiting.done()
+            with pytest.raises(QueryTimeout):
+                await runaway
+            assert (await in_thread).body.endswith(b"true}")
+            assert (await waiting).body.endswith(b"true}")
+            (second,) = pool.worker_pids()
+            assert second != first and not alive(first) and pool.killed == 1
+
+        asyncio.run(scenario())
+    finally:
+        knowledge_base.close()
+
+
+def test_a_query_whose_caller_goes_away_on_the_event_loop_ends_its_work(tmp_path):
+    # An ASGI request task is cancelled when its client disconnects: its worker is killed
+    # (the work really stops) and its place is free for the next query at once.
+    import asyncio
+
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 30.0, "query_workers": 1,
+         "query_queue": 0}, environ={}))
+    try:
+        async def scenario():
+            assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+            pool = knowledge_base._worker_pool()
+            (first,) = pool.worker_pids()
+            runaway = asyncio.create_task(knowledge_base.public_answer_async(ENDLESS))
+            await asyncio.sleep(0.3)
+            runaway.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await runaway
+            started = time.monotonic()
+            assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+            assert time.monotonic() - started < 5
+            (second,) = pool.worker_pids()
+            assert second != first and not alive(first)
+
+        asyncio.run(scenario())
+    finally:
+        knowledge_base.close()
+
+
+def test_a_query_that_hoards_memory_is_stopped_on_the_event_loop(tmp_path):
+    import asyncio
+
+    hoarder = ("SELECT ?w ?x ?y ?z WHERE { "
+               + " ".join(f"VALUES ?{v} {{ {_HUNDRED} }}" for v in "wxyz") + " } ORDER BY ?z ?y ?x ?w")
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 20.0, "query_workers": 1,
+         "query_memory_limit": 150}, environ={}))
+    try:
+        async def scenario():
+            with pytest.raises(QueryTooLarge) as raised:
+                await knowledge_base.public_answer_async(hoarder)
+            assert raised.value.code == "query_memory_limit"
+            assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+
+        asyncio.run(scenario())
     finally:
         knowledge_base.close()

@@ -2,8 +2,11 @@
 
 The cases of ``sparql/sparql11/protocol/manifest.ttl`` (w3c/rdf-tests) are transcribed
 below, request by request, with the status and result format the manifest expects. They
-run twice: on the in-memory store (queries in the request thread) and on the on-disk
-store, where queries go through the worker processes of :mod:`kb.sparql.workers`.
+run three times: on the in-memory store (queries in the request thread), on the on-disk
+store, where queries go through the worker processes of :mod:`kb.sparql.workers`, and on
+the on-disk store through the production server's ASGI application (``server.asgi``, whose
+/sparql answers on its event loop), driven through a2wsgi's ASGI-to-WSGI adapter by the
+same test client.
 """
 
 from __future__ import annotations
@@ -49,19 +52,33 @@ def seed(knowledge_base: KnowledgeBase) -> None:
     ])
 
 
-@pytest.fixture(scope="module", params=["in_thread", "workers"])
-def knowledge_base(request, tmp_path_factory):
+@pytest.fixture(scope="module", params=["in_thread", "workers", "asgi"])
+def mode(request) -> str:
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def knowledge_base(mode, tmp_path_factory):
     data = tmp_path_factory.mktemp("protocol") / "data"
     settings = Settings.load({"data": str(data), "query_workers": 2, "query_row_limit": 50}, environ={})
-    base = KnowledgeBase(settings, in_memory=request.param == "in_thread")
+    base = KnowledgeBase(settings, in_memory=mode == "in_thread")
     seed(base)
     yield base
     base.close()
 
 
 @pytest.fixture(scope="module")
-def client(knowledge_base):
-    return create_app({"KNOWLEDGE_BASE": knowledge_base, "TESTING": True}).test_client()
+def client(mode, knowledge_base):
+    config = {"KNOWLEDGE_BASE": knowledge_base, "TESTING": True}
+    if mode == "asgi":
+        from a2wsgi import ASGIMiddleware
+        from werkzeug.test import Client
+
+        from server.asgi import create_asgi_app
+
+        app = ASGIMiddleware(create_asgi_app(config))
+        return Client(app, create_app(config).response_class)
+    return create_app(config).test_client()
 
 
 def _store_contents(knowledge_base) -> tuple:

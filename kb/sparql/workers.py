@@ -37,6 +37,7 @@ then runs queries in its own threads with only the cooperative limit (see
 
 from __future__ import annotations
 
+import asyncio
 import ctypes
 import ctypes.util
 import logging
@@ -118,7 +119,7 @@ class QueryWorkerPool:
         self.admission = admission or Admission(size, what="query workers")
         self._idle: deque[_Worker] = deque()
         self._all: set[_Worker] = set()
-        self._changed = threading.Condition()
+        self._lock = threading.Lock()
         self._closed = False
         # Every worker is started by this one thread: a worker's parent-death signal fires
         # when the thread that started it ends, and this one lives as long as the pool.
@@ -143,25 +144,57 @@ class QueryWorkerPool:
             ``StoreUnavailable`` ...), re-raised here with its class, code and message.
         """
         with self.admission.admitted(client):
-            return self._answer_on(self._take(job.generation), job)
+            worker = self._take(job.generation)
+            try:
+                # A new worker's start (imports, opening the store) is not the query's time.
+                worker.wait_until_ready(time.monotonic() + _START_LIMIT)
+                deadline = time.monotonic() + job.time_limit
+                worker.send(job)
+                reply = worker.receive(deadline + _GRACE, self.memory_limit_mib)
+            except OSError as error:  # the worker died under us (killed by the kernel?)
+                self._discard(worker, job.generation)
+                raise _worker_failed(error) from None
+            except BaseException:
+                self._discard(worker, job.generation)
+                raise
+            return self._finish(worker, job, reply, self._discard)
 
-    def _answer_on(self, worker: _Worker, job: QueryJob) -> Answer:
-        try:
-            # A new worker's start (imports, opening the store) is not the query's time.
-            worker.wait_until_ready(time.monotonic() + _START_LIMIT)
-            deadline = time.monotonic() + job.time_limit
-            baseline = worker.resident_mib()  # after its imports and store: not the query's
-            worker.send(job)
-            reply = worker.receive(deadline + _GRACE, self.memory_limit_mib, baseline)
-        except OSError as error:  # the worker died under us (killed by the kernel?)
-            self._discard(worker, job.generation)
-            raise RoboEarthError(f"a query worker failed: {error}", code="query_worker_failed") from None
-        except BaseException:
-            self._discard(worker, job.generation)
-            raise
+    async def answer_async(self, job: QueryJob, client: str | None = None) -> Answer:
+        """:meth:`answer` for a coroutine of the server's event loop: the query waits for
+        its place and for its answer without holding a thread; the loop only writes the
+        job and reads the reply (the pool's start, and a killed worker's replacement, run
+        in the loop's default executor)."""
+        loop = asyncio.get_running_loop()
+
+        async def discard(worker: _Worker, generation: int) -> None:
+            await loop.run_in_executor(None, self._discard, worker, generation)
+
+        async with self.admission.admitted_async(client):
+            worker = self._take_idle()
+            if worker is None:
+                worker = await loop.run_in_executor(None, self._take, job.generation)
+            try:
+                if not worker.ready:
+                    worker.check_ready(await worker.receive_async(time.monotonic() + _START_LIMIT))
+                deadline = time.monotonic() + job.time_limit
+                worker.send(job)
+                reply = await worker.receive_async(deadline + _GRACE, self.memory_limit_mib)
+            except OSError as error:
+                await discard(worker, job.generation)
+                raise _worker_failed(error) from None
+            except BaseException:  # its caller went away (cancelled): the work stops too
+                await discard(worker, job.generation)
+                raise
+            if reply is None or reply is _OVER_MEMORY:
+                await discard(worker, job.generation)
+            return self._finish(worker, job, reply, lambda *_: None)
+
+    def _finish(self, worker: _Worker, job: QueryJob, reply, discard) -> Answer:
+        """The answer in ``reply``, or the error it stands for; ``discard`` ends a worker
+        that ran past a limit (the caller's way: at once, or already done)."""
         if reply is None or reply is _OVER_MEMORY:
-            self._discard(worker, job.generation)
-            with self._changed:
+            discard(worker, job.generation)
+            with self._lock:
                 self.killed += 1
             if reply is _OVER_MEMORY:
                 raise QueryTooLarge(f"the query needed more than {self.memory_limit_mib} MiB "
@@ -171,9 +204,9 @@ class QueryWorkerPool:
         self._give_back(worker)
         status, *values = reply
         if status == "ok":
-            body, media_type = values
+            body, media_type, _ = values
             return Answer(body, media_type)
-        class_name, code, message = values
+        class_name, code, message, _ = values
         error_class = getattr(kb.errors, class_name, RoboEarthError)
         if not (isinstance(error_class, type) and issubclass(error_class, RoboEarthError)):
             error_class = RoboEarthError
@@ -181,18 +214,17 @@ class QueryWorkerPool:
 
     def worker_pids(self) -> list[int]:
         """The process ids of the live workers (for tests and figures)."""
-        with self._changed:
+        with self._lock:
             return [worker.pid for worker in self._all]
 
     def close(self) -> None:
         """End every worker: idle ones are asked to exit, busy ones are killed."""
-        with self._changed:
+        with self._lock:
             self._closed = True
             workers = list(self._all)
             idle = set(self._idle)
             self._all.clear()
             self._idle.clear()
-            self._changed.notify_all()
         self.admission.close()
         for worker in workers:
             worker.stop(kill=worker not in idle)
@@ -200,10 +232,16 @@ class QueryWorkerPool:
 
     # -- the pool ---------------------------------------------------------------------
 
+    def _take_idle(self) -> _Worker | None:
+        """An idle worker for an admitted query; ``None`` if the pool must start first."""
+        with self._lock:
+            self._check_open()
+            return self._idle.pop() if self._idle else None
+
     def _take(self, generation: int) -> _Worker:
         """An idle worker for an admitted query (the admission holds one place per worker,
         so there is one, or the pool has not started yet)."""
-        with self._changed:
+        with self._lock:
             self._check_open()
             if self._idle:
                 return self._idle.pop()
@@ -225,26 +263,36 @@ class QueryWorkerPool:
             raise RoboEarthError("the knowledge base is closed", code="closed")
 
     def _give_back(self, worker: _Worker) -> None:
-        with self._changed:
+        with self._lock:
             if self._closed:
                 stop = True
             else:
                 stop = False
-                self._idle.append(worker)  # most recently used is taken first: warm caches
-                self._changed.notify_all()
+                # Most recently used is taken first: a worker that answers one query after
+                # another keeps its caches warm (taken in turns, four workers each cost
+                # 2.5 times the CPU per short query that one does).
+                self._idle.append(worker)
         if stop:
             worker.stop(kill=False)
 
     def _discard(self, worker: _Worker, generation: int) -> None:
         worker.stop(kill=True)
-        with self._changed:
+        with self._lock:
             self._all.discard(worker)
-            if not self._closed:
-                # Replace it at once, so the pool is warm again by the next query.
-                replacement = self._start(generation)
+            closed = self._closed
+        if closed:
+            return
+        # Replace it at once, so the pool is warm again by the next query.
+        replacement = self._start(generation)
+        with self._lock:
+            if self._closed:
+                stop = True
+            else:
+                stop = False
                 self._all.add(replacement)
                 self._idle.appendleft(replacement)
-            self._changed.notify_all()
+        if stop:
+            replacement.stop(kill=True)
 
 
 class _Worker:
@@ -254,6 +302,10 @@ class _Worker:
         self.process = process
         self.pid = process.pid
         self.ready = False  #: it said so: imports done, store open
+        #: Its resident memory after its last answer (or when it became ready), as it
+        #: reported it: what it holds between queries (imports, store, caches) is not a
+        #: query's, so the memory limit counts from here.
+        self.baseline_mib = 0.0
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
@@ -275,21 +327,24 @@ class _Worker:
         RoboEarthError
             It was not ready by ``deadline``, or ended (the caller kills it).
         """
-        if self.ready:
-            return
-        if self.receive(deadline) != ("ready",):
+        if not self.ready:
+            self.check_ready(self.receive(deadline))
+
+    def check_ready(self, reply) -> None:
+        """Take ``reply``, the first frame received from a new worker, as its ready frame."""
+        if not (isinstance(reply, tuple) and reply[:1] == ("ready",)):
             raise RoboEarthError(f"a query worker did not start within {_START_LIMIT:g} s; see the "
                                  "server log", code="query_worker_failed")
+        self.baseline_mib = reply[1]
         self.ready = True
 
     def send(self, job: QueryJob) -> None:
         _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
 
-    def receive(self, deadline: float, memory_limit_mib: int = 0, baseline_mib: float = 0.0):
+    def receive(self, deadline: float, memory_limit_mib: int = 0):
         """The worker's reply; ``None`` if none began to arrive before ``deadline``;
-        ``_OVER_MEMORY`` if the worker's resident memory grew past ``baseline_mib`` by
-        more than ``memory_limit_mib`` (what it held before the query, its imports and
-        caches, is not the query's)."""
+        ``_OVER_MEMORY`` if the worker's resident memory grew past its
+        :attr:`baseline_mib` by more than ``memory_limit_mib``."""
         # poll, not select: a busy server's descriptors may be numbered past FD_SETSIZE.
         poller = select.poll()
         poller.register(self.process.stdout, select.POLLIN | select.POLLHUP | select.POLLERR)
@@ -299,21 +354,52 @@ class _Worker:
                 return None
             wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
             if poller.poll(max(1, int(wait * 1000))):
-                break
-            if memory_limit_mib and self.resident_mib() - baseline_mib > memory_limit_mib:
+                return self._read_reply()
+            if self._over(memory_limit_mib):
                 return _OVER_MEMORY
+
+    async def receive_async(self, deadline: float, memory_limit_mib: int = 0):
+        """:meth:`receive` without blocking the event loop: the loop watches the pipe,
+        and reads the reply once it begins to arrive (the worker writes it in one go)."""
+        loop = asyncio.get_running_loop()
+        descriptor = self.process.stdout.fileno()
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
+            woken = loop.create_future()
+            loop.add_reader(descriptor, _settle, woken, True)
+            timer = loop.call_later(wait, _settle, woken, False)
+            try:
+                arrived = await woken
+            finally:
+                loop.remove_reader(descriptor)
+                timer.cancel()
+            if arrived:
+                return self._read_reply()
+            if self._over(memory_limit_mib):
+                return _OVER_MEMORY
+
+    def _read_reply(self):
         frame = _read_frame(self.process.stdout)
         if frame is None:
             raise RoboEarthError("a query worker ended without answering; see the server log",
                                  code="query_worker_failed")
-        return pickle.loads(frame)
+        reply = pickle.loads(frame)
+        if reply[0] in ("ok", "error"):
+            self.baseline_mib = reply[-1]
+        return reply
+
+    def _over(self, memory_limit_mib: int) -> bool:
+        return bool(memory_limit_mib) and self.resident_mib() - self.baseline_mib > memory_limit_mib
 
     def resident_mib(self) -> float:
         """The worker's resident memory (Linux ``/proc``; 0 where that is missing)."""
         try:
-            with open(f"/proc/{self.pid}/statm") as statm:
-                return int(statm.read().split()[1]) * _PAGE_SIZE / 2**20
-        except (OSError, IndexError, ValueError):
+            with open(f"/proc/{self.pid}/statm", "rb") as statm:
+                return _statm_mib(statm.read())
+        except OSError:
             return 0.0
 
     def stop(self, *, kill: bool) -> None:
@@ -334,6 +420,23 @@ class _Worker:
                 pipe.close()
             except OSError:
                 pass
+
+
+def _settle(future: asyncio.Future, value: bool) -> None:
+    if not future.done():
+        future.set_result(value)
+
+
+def _statm_mib(statm: bytes) -> float:
+    """The resident size in MiB that a ``/proc/PID/statm`` text gives (0 if unreadable)."""
+    try:
+        return int(statm.split()[1]) * _PAGE_SIZE / 2**20
+    except (IndexError, ValueError):
+        return 0.0
+
+
+def _worker_failed(error: OSError) -> RoboEarthError:
+    return RoboEarthError(f"a query worker failed: {error}", code="query_worker_failed")
 
 
 # The directory that holds the ``kb`` package.
@@ -432,7 +535,15 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
 
     store = OxigraphStore(store_path, read_only=True)
     opened_at = generation
-    _write_frame(replies, pickle.dumps(("ready",), protocol=pickle.HIGHEST_PROTOCOL))
+    try:  # kept open: each reply says how much memory the worker holds after it
+        statm = os.open("/proc/self/statm", os.O_RDONLY)
+    except OSError:
+        statm = None
+
+    def resident() -> float:
+        return 0.0 if statm is None else _statm_mib(os.pread(statm, 256, 0))
+
+    _write_frame(replies, pickle.dumps(("ready", resident()), protocol=pickle.HIGHEST_PROTOCOL))
     while True:
         frame = _read_frame(jobs)
         if frame is None:
@@ -455,7 +566,7 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
         except Exception as error:  # a bug: tell the caller, keep serving
             log.exception("query worker failed")
             reply = ("error", "RoboEarthError", "internal_error", f"the query worker failed: {error}")
-        _write_frame(replies, pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+        _write_frame(replies, pickle.dumps(reply + (resident(),), protocol=pickle.HIGHEST_PROTOCOL))
 
 
 def _answer(store, job: QueryJob) -> Answer:

@@ -1,0 +1,178 @@
+"""The production server's application: ASGI, for granian (README, "Running in production").
+
+``create_asgi_app()`` wraps the Flask application of :func:`server.app.create_app`:
+
+- SPARQL queries (``GET`` and ``POST`` on ``/sparql``) are answered on the event loop:
+  the request is read with the same functions as the Flask view (``server.sparql``), the
+  query waits for its place and its worker's answer without holding a thread
+  (:meth:`kb.knowledge.KnowledgeBase.public_answer_async`), and errors are the same JSON.
+  One thread then carries every query in flight: measured on two cores, the threads of a
+  WSGI server that each block on a query worker spent more CPU handing the interpreter
+  lock to each other than the queries took (``benchmarks/sparql.py``).
+- Everything else (pages, the API, a browser opening a query URL, a body without a
+  length or over the upload limit) goes to Flask, in ``web_threads`` threads (a2wsgi).
+
+On shutdown (ASGI lifespan) the knowledge base is closed: the store flushed, the query
+workers ended.
+
+Run it with::
+
+    granian --interface asgi --factory server.asgi:create_asgi_app
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+from a2wsgi import WSGIMiddleware
+from werkzeug.wrappers import Request
+
+from kb.errors import PayloadTooLarge, RoboEarthError
+from kb.sparql.admission import QUERY_CLIENT
+from server.app import client_name, create_app
+from server.errors import error_headers
+from server.sparql import (
+    answer_headers,
+    browser_asking,
+    query_options,
+    read_query_request,
+)
+
+log = logging.getLogger(__name__)
+
+_SPARQL_PATHS = ("/sparql", "/sparql/")
+
+
+def create_asgi_app(config: Mapping[str, Any] | None = None):
+    """The ASGI application; ``config`` as for :func:`server.app.create_app`."""
+    flask_app = create_app(config)
+    knowledge_base = flask_app.extensions["roboearth"]
+    pages = WSGIMiddleware(flask_app, workers=knowledge_base.settings.web_threads)
+    body_limit = flask_app.config["MAX_CONTENT_LENGTH"]
+
+    async def application(scope, receive, send) -> None:
+        if scope["type"] == "lifespan":
+            await _lifespan(receive, send, knowledge_base)
+        elif (scope["type"] == "http" and scope["path"] in _SPARQL_PATHS
+              and scope["method"] in ("GET", "POST")
+              and await _answer_query(scope, receive, send, knowledge_base, body_limit)):
+            pass
+        else:
+            async def receive_coroutine():
+                # a2wsgi hands receive() to run_coroutine_threadsafe, which takes only a
+                # coroutine; granian's receive() returns another kind of awaitable.
+                return await receive()
+
+            await pages(scope, receive_coroutine, send)
+
+    return application
+
+
+async def _lifespan(receive, send, knowledge_base) -> None:
+    while True:
+        message = await receive()
+        if message["type"] == "lifespan.startup":
+            await send({"type": "lifespan.startup.complete"})
+        elif message["type"] == "lifespan.shutdown":
+            await asyncio.get_running_loop().run_in_executor(None, knowledge_base.close)
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+
+
+async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -> bool:
+    """Answer one SPARQL request; False, with nothing read or sent, when Flask should
+    (a browser asking for the query page, a body of unknown length or over the limit)."""
+    headers = _headers(scope)
+    if scope["method"] == "POST":
+        length = headers.get("content-length", "")
+        if not length.isdigit() or int(length) > body_limit:
+            return False
+        body = await _body(receive, body_limit)
+        if body is None:  # the client went away
+            return True
+    else:
+        body = b""
+    request = Request(_environ(scope, headers, body))
+    status, response_headers, payload = 200, [], b""
+    try:
+        parameters, text = read_query_request(request)
+        if request.method == "GET" and browser_asking(request, parameters):
+            return False
+        QUERY_CLIENT.set(client_name(knowledge_base, request.headers.get("Authorization"),
+                                     request.remote_addr))
+        answer = await knowledge_base.public_answer_async(text, accept=headers.get("accept"),
+                                                          **query_options(parameters))
+        response_headers, payload = answer_headers(answer), answer.body
+    except RoboEarthError as error:
+        status = error.status
+        response_headers = [("Content-Type", "application/json"), *error_headers(error).items()]
+        payload = json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
+    except Exception:
+        log.exception("unhandled error")
+        status = 500
+        response_headers = [("Content-Type", "application/json")]
+        payload = (b'{"error":{"code":"internal_error","message":'
+                   b'"internal server error; see the server log"}}\n')
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(name.lower().encode("latin-1"), value.encode("latin-1"))
+                            for name, value in response_headers]
+                + [(b"content-length", str(len(payload)).encode())]})
+    await send({"type": "http.response.body", "body": payload})
+    return True
+
+
+def _headers(scope) -> dict[str, str]:
+    """The request's headers by lower-case name (repeated ones joined, as WSGI does)."""
+    headers: dict[str, str] = {}
+    for name, value in scope["headers"]:
+        key, text = name.decode("latin-1").lower(), value.decode("latin-1")
+        headers[key] = f"{headers[key]},{text}" if key in headers else text
+    return headers
+
+
+async def _body(receive, limit: int) -> bytes | None:
+    """The request body (the server holds it to its Content-Length, checked against
+    ``limit`` before); ``None`` if the client disconnected first."""
+    chunks, size = [], 0
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > limit:  # never through a server that keeps to Content-Length
+            raise PayloadTooLarge(f"the request body is over the upload limit of {limit} bytes")
+        chunks.append(chunk)
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+def _environ(scope, headers: dict[str, str], body: bytes) -> dict:
+    """The WSGI environ of ``scope`` that werkzeug's ``Request`` reads (no more)."""
+    client = scope.get("client") or ("", 0)
+    server = scope.get("server") or ("localhost", 80)
+    environ = {
+        "REQUEST_METHOD": scope["method"],
+        "SCRIPT_NAME": scope.get("root_path", ""),
+        "PATH_INFO": scope["path"],
+        "QUERY_STRING": scope["query_string"].decode("latin-1"),
+        "SERVER_NAME": server[0],
+        "SERVER_PORT": str(server[1]),
+        "SERVER_PROTOCOL": f"HTTP/{scope.get('http_version', '1.1')}",
+        "REMOTE_ADDR": client[0],
+        "wsgi.url_scheme": scope.get("scheme", "http"),
+        "wsgi.input": io.BytesIO(body),
+    }
+    for name, value in headers.items():
+        if name == "content-type":
+            environ["CONTENT_TYPE"] = value
+        elif name == "content-length":
+            environ["CONTENT_LENGTH"] = value
+        else:
+            environ["HTTP_" + name.upper().replace("-", "_")] = value
+    return environ
