@@ -198,7 +198,7 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
         finally:
             peer.terminate()
             peer.wait(timeout=10)
-    print(f"ratio:    {figures['ours'][0] / figures['oxigraph'][0]:.2f} of oxigraph's throughput (goal >= 0.3)")
+    print(f"ratio:    {figures['ours'][0] / figures['oxigraph'][0]:.2f} of oxigraph's throughput (goal >= 0.6, issue 12)")
 
 
 def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
