@@ -50,13 +50,18 @@ from kb.settings import Settings  # noqa: E402
 from tests.live_server import free_port, running_server, wait_until_up  # noqa: E402
 
 REPOSITORY = Path(__file__).resolve().parent.parent
+#: Seconds of the engine's own time limit (and of the service's, in the /sparql part).
+#: Oxigraph server keeps one thread per query for its whole time limit (OriginTrail/dkg
+#: issue 1757 measured it; README, "Beyond one machine"): at 2,500 queries/s a limit of
+#: 10 s means 25,000 threads, past which it answers "Resource temporarily unavailable".
+ENGINE_TIMEOUT = 2
 
 
 def engine(location: Path, log: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     with log.open("wb") as output:
         process = subprocess.Popen([str(OXIGRAPH), "serve", "--location", str(location),
-                                    "--bind", f"127.0.0.1:{port}", "--timeout-s", "10"],
+                                    "--bind", f"127.0.0.1:{port}", "--timeout-s", str(ENGINE_TIMEOUT)],
                                    stdout=output, stderr=subprocess.STDOUT)
     wait_until_up(f"http://127.0.0.1:{port}/query?query=ASK%7B%7D", process)
     return process, f"127.0.0.1:{port}"
@@ -68,8 +73,9 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
         subprocess.run(["cp", "-r", str(copy), str(location)], check=True)
     process, host = engine(location, data / "engine.log")
     try:
+        # The default admission (4 places to the engine, a queue of 16), as production runs.
         env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
-               "ROBOEARTH_QUERY_WORKERS": "0"}
+               "ROBOEARTH_QUERY_TIME_LIMIT": str(ENGINE_TIMEOUT)}
         with running_server(data / "remote-data", data / "server-remote.log", environment=env,
                             production=True, workers=workers) as ours:
             figures = compare({"service": (ours.url.removeprefix("http://"), "/sparql"),

@@ -222,8 +222,10 @@ class KnowledgeBase:
         """:meth:`public_answer` for a coroutine of the server's event loop (``server.asgi``):
         the same checks, limits, admission and errors. On the on-disk store the query
         waits for its place and its worker's answer in the loop, holding no thread; on a
-        remote store, or in-thread (the in-memory store), the store's own call runs in the
-        loop's default executor once the query has its place.
+        remote store it waits for its place and the engine's answer there too
+        (:meth:`kb.store.sparql_http.SparqlHttpStore.answer_async`). In-thread (the
+        in-memory store, or ``query_workers = 0`` on the on-disk one) the store's own call
+        runs in the loop's default executor.
         """
         formats, limits = self._public_limits(text, accept, format_hints)
         loop = asyncio.get_running_loop()
@@ -232,9 +234,13 @@ class KnowledgeBase:
             return self.store.answer(text, formats=formats, default_graphs=default_graphs,
                                      named_graphs=named_graphs, **limits)
 
-        if isinstance(self.store, SparqlHttpStore) and self._admission is not None:
+        if isinstance(self.store, SparqlHttpStore):
+            if self._admission is None:  # query_workers = 0: no admission
+                return await self.store.answer_async(text, formats=formats, default_graphs=default_graphs,
+                                                     named_graphs=named_graphs, **limits)
             async with self._admission.admitted_async():  # the store's clock starts inside
-                return await loop.run_in_executor(None, in_thread)
+                return await self.store.answer_async(text, formats=formats, default_graphs=default_graphs,
+                                                     named_graphs=named_graphs, **limits)
         workers = self._worker_pool()
         if workers is None:
             return await loop.run_in_executor(None, in_thread)

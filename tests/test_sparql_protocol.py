@@ -3,10 +3,11 @@
 The cases of ``sparql/sparql11/protocol/manifest.ttl`` (w3c/rdf-tests) are transcribed
 below, request by request, with the status and result format the manifest expects. They
 run three times: on the in-memory store (queries in the request thread), on the on-disk
-store, where queries go through the worker processes of :mod:`kb.sparql.workers`, and on
-the on-disk store through the production server's ASGI application (``server.asgi``, whose
-/sparql answers on its event loop), driven through a2wsgi's ASGI-to-WSGI adapter by the
-same test client.
+store, where queries go through the worker processes of :mod:`kb.sparql.workers`, and
+through the production server's ASGI application (``server.asgi``, whose /sparql answers
+on its event loop), driven through a2wsgi's ASGI-to-WSGI adapter by the same test client:
+on the on-disk store, and on Oxigraph server (the engine answers over the loop's own
+connections, :class:`kb.store.sparql_http._LoopConnections`).
 """
 
 from __future__ import annotations
@@ -52,25 +53,36 @@ def seed(knowledge_base: KnowledgeBase) -> None:
     ])
 
 
-@pytest.fixture(scope="module", params=["in_thread", "workers", "asgi"])
+@pytest.fixture(scope="module", params=["in_thread", "workers", "asgi", "asgi-remote"])
 def mode(request) -> str:
     return request.param
 
 
 @pytest.fixture(scope="module")
-def knowledge_base(mode, tmp_path_factory):
+def knowledge_base(mode, tmp_path_factory, engine_servers):
     data = tmp_path_factory.mktemp("protocol") / "data"
     settings = Settings.load({"data": str(data), "query_workers": 2, "query_row_limit": 50}, environ={})
-    base = KnowledgeBase(settings, in_memory=mode == "in_thread")
+    if mode == "asgi-remote":
+        from kb.store.sparql_http import SparqlHttpStore
+        from tests import engines
+
+        engine = engine_servers("oxigraph-server")
+        store = SparqlHttpStore(engine.query_url, engine.update_url)
+        engines.clear(store)
+        base = KnowledgeBase(settings, store=store)
+    else:
+        base = KnowledgeBase(settings, in_memory=mode == "in_thread")
     seed(base)
     yield base
+    if mode == "asgi-remote":
+        engines.clear(base.store)
     base.close()
 
 
 @pytest.fixture(scope="module")
 def client(mode, knowledge_base):
     config = {"KNOWLEDGE_BASE": knowledge_base, "TESTING": True}
-    if mode == "asgi":
+    if mode.startswith("asgi"):
         from a2wsgi import ASGIMiddleware
         from werkzeug.test import Client
 

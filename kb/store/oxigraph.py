@@ -427,6 +427,12 @@ def _named_node(iri: str) -> ox.NamedNode:
         raise BadInput(f"not a valid IRI: {iri!r} ({error})", code="bad_iri") from None
 
 
+def check_iri(iri: str) -> None:
+    """Refuse (``bad_iri``) what Oxigraph would not take as an IRI: a protocol dataset's
+    graph, checked before a remote engine is asked (whose refusal would not say so)."""
+    _named_node(iri)
+
+
 def _binding_to_ox(value: Binding):
     if isinstance(value, (URIRef, BNode, Literal)):
         return _term_to_ox(value)

@@ -63,6 +63,7 @@ The engine is told by the ``Server`` header of its first answer.
 
 from __future__ import annotations
 
+import asyncio
 import http.client
 import json
 import secrets
@@ -70,6 +71,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from urllib.parse import urlencode, urlsplit
 
 from rdflib import BNode, Literal, URIRef
@@ -79,7 +81,7 @@ from kb.sparql.checks import check_public_query, is_update, names_an_iri_in, ref
 from kb.sparql.named import substituted
 from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
-from kb.store.oxigraph import binding_text, convert_answer, ntriples_text, parse_rdf, query_kind
+from kb.store.oxigraph import binding_text, check_iri, convert_answer, ntriples_text, parse_rdf, query_kind
 
 #: The graph of the service's own state: the shared generation. Not knowledge: it is left
 #: out of :meth:`SparqlHttpStore.graph_names` and of exports.
@@ -124,6 +126,7 @@ class SparqlHttpStore:
         self.path = None  # not on this machine's disk: no query workers read it
         self._timeout = timeout
         self._pools = {url: _Connections(url, connections) for url in {self.query_url, self.update_url}}
+        self._loop_pools = {self.query_url: _LoopConnections(self.query_url, connections)}
         self._engine: str | None = None
         self._engine_lock = threading.Lock()
 
@@ -229,6 +232,73 @@ class SparqlHttpStore:
         closed) at ``row_limit`` rows or at ``time_limit`` seconds, whichever comes first;
         the engine's own time limit stops its work.
         """
+        query = self._public_query(text, formats, row_limit, time_limit, default_graphs,
+                                   named_graphs, base_iri)
+        try:
+            response = self._send(self.query_url, query.fields, query.accept, timeout=time_limit)
+        except _EngineTimeout:
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except BadInput as error:
+            raise query.refused(error) from None
+        media_type = _media_type(response)
+        try:
+            max_lines = query.line_limit(media_type)
+        except BaseException:
+            response.discard()
+            raise
+        try:
+            body = _read_limited(response, max_lines, query.deadline)
+        except _TooManyLines:
+            raise query.too_many_rows() from None
+        return query.answer(media_type, body)
+
+    async def answer_async(self, text: str, *, formats: Negotiated, row_limit: int, time_limit: float,
+                           default_graphs: Sequence[str] | None = None,
+                           named_graphs: Sequence[str] | None = None,
+                           base_iri: str | None = None) -> Answer:
+        """:meth:`answer` for a coroutine of the server's event loop (``server.asgi``): the
+        request goes over the loop's own keep-alive connections to the engine
+        (:class:`_LoopConnections`), so a query in flight holds no thread."""
+        if self._engine is None:  # told once, by a blocking request: not on the loop
+            await asyncio.get_running_loop().run_in_executor(None, lambda: self.engine)
+        query = self._public_query(text, formats, row_limit, time_limit, default_graphs,
+                                   named_graphs, base_iri)
+        body = urlencode(query.fields, doseq=True).encode("utf-8")
+        connections = self._loop_pools[self.query_url]
+        try:
+            status, media_type, stream = await connections.post(body, query.accept, query.deadline)
+        except TimeoutError:
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except (OSError, _BadResponse) as error:
+            raise StoreUnavailable(f"the store at {self.query_url} cannot be reached: {error}") from None
+        try:
+            if status >= 400:
+                message = (await stream.read_all(query.deadline))[:400].decode("utf-8", "replace").strip()
+                try:
+                    _raise_refusal(self.query_url, status, message)
+                except BadInput as error:
+                    raise query.refused(error) from None
+            max_lines = query.line_limit(media_type)
+            answer_body = await stream.read_limited(max_lines, query.deadline)
+        except _TooManyLines:
+            stream.discard()
+            raise query.too_many_rows() from None
+        except TimeoutError:
+            stream.discard()
+            raise QueryTimeout("the query ran past the time limit and was stopped") from None
+        except (OSError, _BadResponse) as error:
+            stream.discard()
+            raise StoreUnavailable(f"the store at {self.query_url} failed while answering: {error}") from None
+        except BaseException:
+            stream.discard()
+            raise
+        stream.release()
+        return query.answer(media_type, answer_body)
+
+    def _public_query(self, text: str, formats: Negotiated, row_limit: int, time_limit: float,
+                      default_graphs: Sequence[str] | None, named_graphs: Sequence[str] | None,
+                      base_iri: str | None) -> _PublicQuery:
+        """The request for a public query, after every check made before it is sent."""
         shape = check_public_query(text)
         if self.engine == "virtuoso":
             # Virtuoso's query endpoint runs an update sent as a query: the text must parse
@@ -249,52 +319,18 @@ class SparqlHttpStore:
                                code="builtin_refused")
             if unknown_function is not None:
                 raise unknown_function
+        for graph in (*(default_graphs or ()), *(named_graphs or ())):
+            check_iri(graph)
         if named_graphs is not None and default_graphs is None:
             default_graphs = [_EMPTY_GRAPH]  # Protocol 2.1.4: named graphs only, empty default
         union = default_graphs is None and not shape.states_its_dataset
         fields = self._dataset(union, default_graphs, named_graphs)
-        if base_iri is not None and self.engine == "oxigraph":
-            text = f"BASE <{base_iri}>\n{text}"
+        sent = f"BASE <{base_iri}>\n{text}" if base_iri is not None and self.engine == "oxigraph" else text
         deadline = time.monotonic() + time_limit
         # Line formats, so that rows are counted as they arrive (Virtuoso's TSV is not
         # standard: it answers solutions as JSON, counted after reading).
-        accept = self._accept(text, _ACCEPT_ROWS if self.engine == "virtuoso" else _ACCEPT_LINES, base_iri)
-        try:
-            response = self._send(self.query_url, {"query": text, **fields}, accept, timeout=time_limit)
-        except _EngineTimeout:
-            raise QueryTimeout("the query ran past the time limit and was stopped") from None
-        except BadInput as error:
-            if error.code == "sparql_syntax" and is_update(text):
-                raise refuse_update() from None
-            raise
-        media_type = _media_type(response)
-        kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
-        name = formats.get(kind)
-        if name is None:
-            response.discard()
-            raise not_acceptable_for(kind)
-        # The first TSV line is the header; N-Triples has none.
-        # JSON is counted once decoded (its lines are not rows).
-        max_lines = (row_limit + (media_type == "text/tab-separated-values")
-                     if media_type != "application/sparql-results+json" else None)
-        try:
-            body = _read_limited(response, max_lines, deadline)
-        except _TooManyLines:
-            raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
-                           code="too_many_rows") from None
-        if media_type == "application/sparql-results+json":
-            rows = _solutions_from_json(body)
-            if isinstance(rows, bool):
-                return convert_answer(None, SOLUTIONS, name, boolean=rows)
-            if len(rows) > row_limit:
-                raise BadInput(f"the answer has more than {row_limit} rows; add a LIMIT to the query",
-                               code="too_many_rows")
-            return convert_answer(_rows_as_tsv(rows), SOLUTIONS, name)
-        if media_type == "text/tab-separated-values":
-            if body.strip() in (b"true", b"false"):  # ASK in TSV: one word, no header
-                return convert_answer(None, SOLUTIONS, name, boolean=body.strip() == b"true")
-            return convert_answer(body, SOLUTIONS, name)
-        return convert_answer(body, GRAPH, name)
+        accept = self._accept(sent, _ACCEPT_ROWS if self.engine == "virtuoso" else _ACCEPT_LINES, base_iri)
+        return _PublicQuery(text, {"query": sent, **fields}, accept, deadline, formats, row_limit, base_iri)
 
     def graph_names(self) -> list[str]:
         hidden = _ENGINE_GRAPHS.get(self.engine, set()) | {SERVICE_GRAPH}
@@ -304,6 +340,8 @@ class SparqlHttpStore:
     def close(self) -> None:
         for pool in self._pools.values():
             pool.clear()
+        for loop_pool in self._loop_pools.values():
+            loop_pool.clear()
 
     # -- the protocol -------------------------------------------------------------------------
 
@@ -334,14 +372,77 @@ class SparqlHttpStore:
         except (OSError, http.client.HTTPException) as error:
             raise StoreUnavailable(f"the store at {url} cannot be reached: {error}") from None
         if response.status >= 400:
-            message = _read_all(response)[:400].decode("utf-8", "replace").strip()
-            if response.status in (400, 406, 415) or "syntax" in message.lower() or "SP030" in message:
-                raise BadInput(f"the store refused the request: {message}", code="sparql_syntax")
-            if response.status in (408, 503, 504) or "timeout" in message.lower():
-                raise QueryTimeout("the query ran past the time limit and was stopped")
-            raise RoboEarthError(f"the store at {url} failed ({response.status}): {message}",
-                                 code="store_failed")
+            _raise_refusal(url, response.status, _read_all(response)[:400].decode("utf-8", "replace").strip())
         return response
+
+
+def _raise_refusal(url: str, status: int, message: str) -> None:
+    """Raise what an engine's answer of ``status`` (>= 400) with ``message`` means."""
+    if status in (400, 406, 415) or "syntax" in message.lower() or "SP030" in message:
+        raise BadInput(f"the store refused the request: {message}", code="sparql_syntax")
+    if status in (408, 503, 504) or "timeout" in message.lower():
+        raise QueryTimeout("the query ran past the time limit and was stopped")
+    raise RoboEarthError(f"the store at {url} failed ({status}): {message}", code="store_failed")
+
+
+@dataclass(frozen=True)
+class _PublicQuery:
+    """A public query as sent to the engine, and how its answer is read: the part of
+    :meth:`SparqlHttpStore.answer` on either side of the request, shared by the thread's
+    and the event loop's way of sending it."""
+
+    text: str  #: as the caller gave it
+    fields: dict
+    accept: str
+    deadline: float
+    formats: Negotiated
+    row_limit: int
+    base_iri: str | None
+
+    def refused(self, error: BadInput) -> BadInput:
+        """The error for the engine's refusal ``error``: an update sent as a query is
+        named as one, and a syntax error is told by Oxigraph's parser on the caller's own
+        text (the engine saw a ``BASE`` line before it: its positions are a line off)."""
+        if error.code != "sparql_syntax":
+            return error
+        if is_update(self.text):
+            return refuse_update()
+        try:
+            query_kind(self.text, self.base_iri)
+        except BadInput as own:
+            return own
+        return error
+
+    def line_limit(self, media_type: str) -> int | None:
+        """Most lines the answer may have in ``media_type`` (``None``: counted once
+        decoded), or :class:`kb.errors.NotAcceptable` if the caller takes no format of its kind."""
+        kind = GRAPH if media_type == "application/n-triples" else SOLUTIONS
+        if self.formats.get(kind) is None:
+            raise not_acceptable_for(kind)
+        if media_type == "application/sparql-results+json":
+            return None  # its lines are not rows
+        # The first TSV line is the header; N-Triples has none.
+        return self.row_limit + (media_type == "text/tab-separated-values")
+
+    def too_many_rows(self) -> BadInput:
+        return BadInput(f"the answer has more than {self.row_limit} rows; add a LIMIT to the query",
+                        code="too_many_rows")
+
+    def answer(self, media_type: str, body: bytes) -> Answer:
+        """The caller's answer from the engine's ``body`` in ``media_type``."""
+        if media_type == "application/n-triples":
+            return convert_answer(body, GRAPH, self.formats[GRAPH])
+        name = self.formats[SOLUTIONS]
+        if media_type == "application/sparql-results+json":
+            rows = _solutions_from_json(body)
+            if isinstance(rows, bool):
+                return convert_answer(None, SOLUTIONS, name, boolean=rows)
+            if len(rows) > self.row_limit:
+                raise self.too_many_rows()
+            return convert_answer(_rows_as_tsv(rows), SOLUTIONS, name)
+        if body.strip() in (b"true", b"false"):  # ASK in TSV: one word, no header
+            return convert_answer(None, SOLUTIONS, name, boolean=body.strip() == b"true")
+        return convert_answer(body, SOLUTIONS, name)
 
 
 class _Response(http.client.HTTPResponse):
@@ -420,6 +521,203 @@ class _Connections:
             idle, self._idle = self._idle, []
         for connection in idle:
             connection.close()
+
+
+class _LoopConnections:
+    """Keep-alive connections to one endpoint for coroutines of an event loop: HTTP/1.1
+    over asyncio streams, as much of it as a SPARQL engine's answers need (a status line,
+    headers, a body by ``Content-Length``, chunks or the connection's end).
+
+    Connections belong to the loop that opened them; one found idle from another loop
+    (a test's earlier ``asyncio.run``) is closed instead of used. As :class:`_Connections`,
+    a request that fails on a reused connection before any answer came is sent once more
+    on a new one (public queries change nothing, so a repeat is safe).
+    """
+
+    def __init__(self, url: str, size: int) -> None:
+        parts = urlsplit(url)
+        self._ssl = parts.scheme == "https"
+        self._host, self._port = parts.hostname, parts.port or (443 if self._ssl else 80)
+        self._path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
+        self._host_header = parts.netloc
+        self._size = size
+        self._idle: list[tuple[asyncio.AbstractEventLoop, asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self._lock = threading.Lock()
+
+    async def post(self, body: bytes, accept: str, deadline: float) -> tuple[int, str, _LoopStream]:
+        """Send ``body`` as a form POST; the answer's status, media type and body stream.
+
+        Raises
+        ------
+        TimeoutError
+            No answer began before ``deadline``.
+        OSError, _BadResponse
+            The engine could not be reached, or answered with something other than HTTP/1.x.
+        """
+        request = (f"POST {self._path} HTTP/1.1\r\nHost: {self._host_header}\r\n"
+                   f"Content-Type: application/x-www-form-urlencoded\r\nAccept: {accept}\r\n"
+                   f"Content-Length: {len(body)}\r\n\r\n").encode("latin-1") + body
+        loop = asyncio.get_running_loop()
+        reused = self._take(loop)
+        for connection in ((reused, None) if reused is not None else (None,)):
+            fresh = connection is None
+            if fresh:
+                connection = await _before(deadline, asyncio.open_connection(
+                    self._host, self._port, ssl=self._ssl or None))
+            reader, writer = connection
+            try:
+                writer.write(request)
+                await _before(deadline, writer.drain())
+                status, headers = await _before(deadline, _read_head(reader))
+            except asyncio.IncompleteReadError:
+                writer.close()
+                if fresh:
+                    raise _BadResponse("the engine closed the connection before answering") from None
+                continue  # it closed the idle connection: once more, on a new one
+            except (ConnectionError, _BadResponse):
+                writer.close()
+                if fresh:
+                    raise
+                continue
+            except BaseException:
+                writer.close()
+                raise
+            media_type = headers.get("content-type", "").split(";")[0].strip().lower()
+            return status, media_type, _LoopStream(self, loop, reader, writer, headers)
+        raise AssertionError("unreachable")
+
+    def _take(self, loop: asyncio.AbstractEventLoop):
+        with self._lock:
+            while self._idle:
+                owner, reader, writer = self._idle.pop()
+                if owner is loop and not writer.is_closing():
+                    return reader, writer
+                _close_quietly(writer)
+        return None
+
+    def give_back(self, loop, reader, writer) -> None:
+        with self._lock:
+            if len(self._idle) < self._size:
+                self._idle.append((loop, reader, writer))
+                return
+        writer.close()
+
+    def clear(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for _, _, writer in idle:
+            _close_quietly(writer)
+
+
+class _LoopStream:
+    """The body of one answer on a :class:`_LoopConnections` connection."""
+
+    def __init__(self, pool: _LoopConnections, loop, reader: asyncio.StreamReader,
+                 writer: asyncio.StreamWriter, headers: dict[str, str]) -> None:
+        self._pool, self._loop, self._reader, self._writer = pool, loop, reader, writer
+        self._chunked = "chunked" in headers.get("transfer-encoding", "").lower()
+        length = headers.get("content-length")
+        self._left = int(length) if length is not None and length.isdigit() and not self._chunked else None
+        self._keep = headers.get("connection", "").lower() != "close" and (self._chunked or self._left is not None)
+        self._done = False
+
+    async def read_all(self, deadline: float) -> bytes:
+        return await self.read_limited(None, deadline)
+
+    async def read_limited(self, max_lines: int | None, deadline: float) -> bytes:
+        """The whole body; past ``max_lines`` lines :class:`_TooManyLines`, past
+        ``deadline`` ``TimeoutError`` (the caller then discards the connection)."""
+        chunks, lines = [], 0
+        while True:
+            chunk = await _before(deadline, self._next())
+            if not chunk:
+                return b"".join(chunks)
+            lines += chunk.count(b"\n")
+            if max_lines is not None and lines > max_lines:
+                raise _TooManyLines()
+            chunks.append(chunk)
+
+    async def _next(self) -> bytes:
+        if self._done:
+            return b""
+        if self._chunked:
+            size_line = await self._reader.readline()
+            try:
+                size = int(size_line.split(b";")[0].strip(), 16)
+            except ValueError:
+                raise _BadResponse(f"a bad chunk size line: {size_line[:40]!r}") from None
+            if size == 0:
+                while (await self._reader.readline()) not in (b"\r\n", b"\n", b""):
+                    pass  # trailers
+                self._done = True
+                return b""
+            data = await self._reader.readexactly(size + 2)
+            return data[:-2]
+        if self._left is not None:
+            if self._left == 0:
+                self._done = True
+                return b""
+            data = await self._reader.read(min(self._left, _CHUNK))
+            if not data:
+                raise _BadResponse("the engine closed the connection inside an answer")
+            self._left -= len(data)
+            return data
+        data = await self._reader.read(_CHUNK)  # to the connection's end
+        if not data:
+            self._done = True
+        return data
+
+    def release(self) -> None:
+        """Back to the pool if the answer was read whole and the engine keeps the connection."""
+        if self._done and self._keep:
+            self._pool.give_back(self._loop, self._reader, self._writer)
+        else:
+            self.discard()
+
+    def discard(self) -> None:
+        """Close the connection (an answer abandoned half-read is never reused)."""
+        _close_quietly(self._writer)
+
+
+class _BadResponse(Exception):
+    """The engine's answer is not HTTP/1.x as this client reads it."""
+
+
+async def _before(deadline: float, awaitable):
+    """``awaitable``'s result, or ``TimeoutError`` once ``deadline`` passes."""
+    return await asyncio.wait_for(awaitable, max(0.0, deadline - time.monotonic()))
+
+
+async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]:
+    """The status and headers (lower-case names) of an HTTP/1.x answer."""
+    line = await reader.readline()
+    if not line:
+        raise asyncio.IncompleteReadError(b"", None)
+    parts = line.split(None, 2)
+    if len(parts) < 2 or not parts[0].startswith(b"HTTP/1.") or not parts[1].isdigit():
+        raise _BadResponse(f"not an HTTP/1.x status line: {line[:60]!r}")
+    status = int(parts[1])
+    headers: dict[str, str] = {}
+    while True:
+        line = await reader.readline()
+        if line in (b"\r\n", b"\n"):
+            break
+        if not line:
+            raise _BadResponse("the engine closed the connection inside the headers")
+        if len(headers) > 100:
+            raise _BadResponse("more than 100 headers")
+        name, _, value = line.decode("latin-1").partition(":")
+        headers[name.strip().lower()] = value.strip()
+    if status == 100:  # Continue: the real answer follows
+        return await _read_head(reader)
+    return status, headers
+
+
+def _close_quietly(writer: asyncio.StreamWriter) -> None:
+    try:
+        writer.close()
+    except RuntimeError:  # its loop has closed; the socket goes with it
+        pass
 
 
 class _EngineTimeout(RoboEarthError):
