@@ -6,7 +6,7 @@ Run from the repository root (by hand, not by CI)::
     python benchmarks/scale.py [--runs 3] [--seconds 10] [--clients 8] [--data DIR]
 
 1. The 10,000 maps of ``benchmarks/sparql.py`` are copied (``oxigraph backup``) to a store
-   that ``oxigraph serve`` serves; the service (gunicorn, one process, 8 threads) runs on
+   that ``oxigraph serve`` serves; the service (granian, one process) runs on
    it with ``ROBOEARTH_STORE``. The same client (``--clients`` keep-alive threads, the
    short SELECT of ``benchmarks/sparql.py``) loads the service's /sparql and the engine's
    /query, alternately, ``--runs`` times: requests/s and median latency, and the ratio.
@@ -21,7 +21,7 @@ Run from the repository root (by hand, not by CI)::
    loaded store is kept in ``--data`` for the next run). Each run serves a hard-linked
    backup of it, with the demo environment and robot imported beside them (with their
    files). Then, through the service's own code on that server: the suitable-map lookup
-   (median of 200), the first request of a fresh service process (gunicorn, one process;
+   (median of 200), the first request of a fresh service process (granian, one process;
    a new shape), the first request for each of 5 further new robot shapes (client time on
    loopback, an upper bound of the server time) and a cached map request over HTTP
    (median of 200).
@@ -54,13 +54,18 @@ from kb.settings import Settings  # noqa: E402
 from tests.live_server import free_port, running_server, wait_until_up  # noqa: E402
 
 REPOSITORY = Path(__file__).resolve().parent.parent
+#: Seconds of the engine's own time limit (and of the service's, in the /sparql part).
+#: Oxigraph server keeps one thread per query for its whole time limit (OriginTrail/dkg
+#: issue 1757 measured it; README, "Beyond one machine"): at 2,500 queries/s a limit of
+#: 10 s means 25,000 threads, past which it answers "Resource temporarily unavailable".
+ENGINE_TIMEOUT = 2
 
 
 def engine(location: Path, log: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     with log.open("wb") as output:
         process = subprocess.Popen([str(OXIGRAPH), "serve", "--location", str(location),
-                                    "--bind", f"127.0.0.1:{port}", "--timeout-s", "10"],
+                                    "--bind", f"127.0.0.1:{port}", "--timeout-s", str(ENGINE_TIMEOUT)],
                                    stdout=output, stderr=subprocess.STDOUT)
     wait_until_up(f"http://127.0.0.1:{port}/query?query=ASK%7B%7D", process)
     return process, f"127.0.0.1:{port}"
@@ -72,10 +77,11 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
         subprocess.run(["cp", "-r", str(copy), str(location)], check=True)
     process, host = engine(location, data / "engine.log")
     try:
+        # The default admission (4 places to the engine, a queue of 16), as production runs.
         env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
-               "ROBOEARTH_QUERY_WORKERS": "0"}
-        with running_server(data / "remote-data", data / "gunicorn-remote.log", environment=env,
-                            gunicorn=True, workers=workers) as ours:
+               "ROBOEARTH_QUERY_TIME_LIMIT": str(ENGINE_TIMEOUT)}
+        with running_server(data / "remote-data", data / "server-remote.log", environment=env,
+                            production=True, workers=workers) as ours:
             figures = compare({"service": (ours.url.removeprefix("http://"), "/sparql"),
                                "engine": (host, "/query")}, runs, clients, seconds)
     finally:
@@ -129,8 +135,8 @@ def cached_maps(data: Path, runs: int, seconds: float, clients: int) -> None:
                                                       "store_update": env["ROBOEARTH_STORE_UPDATE"]}, environ={}))
         seed_demo(knowledge_base)
         knowledge_base.close()
-        with running_server(shared, data / "one.log", environment=env, gunicorn=True) as one, \
-                running_server(shared, data / "two.log", environment=env, gunicorn=True) as two:
+        with running_server(shared, data / "one.log", environment=env, production=True) as one, \
+                running_server(shared, data / "two.log", environment=env, production=True) as two:
             port = free_port()
             proxy_env = {**os.environ, "ROBOEARTH_PROXY_BIND": f"127.0.0.1:{port}",
                          "ROBOEARTH_BACKEND_1": one.url.removeprefix("http://"),
@@ -211,7 +217,7 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
             {"data": str(shared), "store": env["ROBOEARTH_STORE"], "store_update": env["ROBOEARTH_STORE_UPDATE"]},
             environ={}))
         import_knowledge(knowledge_base, demo / "export")
-        # One more shape warms the service process (numba loads its kernels on first use).
+        # The first is the fresh process's first map request; five more follow it.
         shapes = [(f"shape-{n}", 0.2 + 0.1 * n, 1.0 + 0.15 * n) for n in range(6)]
         for uid, laser, top in shapes:
             register_robot(knowledge_base, uid, mobile_robot_urdf(uid, laser, top), f"{uid}.urdf")
@@ -227,7 +233,7 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
         print(f"suitable-map lookup, {environments} environments and {maps} maps: median "
               f"{1000 * statistics.median(timings):.2f} ms (goal < 5 ms)", flush=True)
         knowledge_base.close()
-        with running_server(shared, data / "scale-service.log", environment=env, gunicorn=True) as ours:
+        with running_server(shared, data / "scale-service.log", environment=env, production=True) as ours:
             target = ours.url.removeprefix("http://")
             warm_up, *first = [_timed_request(target, uid) for uid, _, _ in shapes]
             map_load(target, 1, 0.2)
