@@ -22,9 +22,10 @@ Run from the repository root (by hand, not by CI)::
    backup of it, with the demo environment and robot imported beside them (with their
    files). Then, through the service's own code on that server: the suitable-map lookup
    (median of 200), the first request of a fresh service process (granian, one process;
-   a new shape), the first request for each of 5 further new robot shapes (client time on
-   loopback, an upper bound of the server time) and a cached map request over HTTP
-   (median of 200).
+   a new shape), the first request for each of 5 further new robot shapes and a cached map
+   request over HTTP (median of 200): the server's own time (its ``Server-Timing``) and
+   the client's on loopback (an upper bound of it, with the connection and the server's
+   queueing).
 
 The embedded comparison (the service on its own store against ``oxigraph serve`` on a
 copy) is ``benchmarks/sparql.py``.
@@ -238,16 +239,21 @@ def at_scale(data: Path, environments: int, maps: int) -> None:
             warm_up, *first = [_timed_request(target, uid) for uid, _, _ in shapes]
             map_load(target, 1, 0.2)
             cached = [_timed_request(target, DEMO_ROBOT) for _ in range(200)]
-        print(f"first request of a fresh service process (a new shape too): {1000 * warm_up:.1f} ms")
-        print(f"first request for a new robot shape: median {1000 * statistics.median(first):.1f} ms, "
-              f"max {1000 * max(first):.1f} ms over {len(first)} shapes (goal < 250 ms)")
-        print(f"cached map request: median {1000 * statistics.median(cached):.2f} ms (goal < 10 ms)")
+        print(f"first request of a fresh service process (a new shape too): server {warm_up[1]:.1f} ms, "
+              f"client {warm_up[0]:.1f} ms")
+        print(f"first request for a new robot shape: server median {statistics.median(s for _, s in first):.1f} ms "
+              f"(max {max(s for _, s in first):.1f}), client median {statistics.median(c for c, _ in first):.1f} ms "
+              f"(max {max(c for c, _ in first):.1f}) over {len(first)} shapes (goal < 250 ms of server time)")
+        print(f"cached map request: client median {statistics.median(c for c, _ in cached):.2f} ms, "
+              f"server median {statistics.median(s for _, s in cached):.2f} ms (goal < 10 ms)")
     finally:
         process.terminate()
         process.wait(10)
 
 
-def _timed_request(host_port: str, robot: str) -> float:
+def _timed_request(host_port: str, robot: str) -> tuple[float, float]:
+    """A map request on a new connection: the client's time and the server's own (its
+    ``Server-Timing``), milliseconds."""
     host, port = host_port.rsplit(":", 1)
     connection = http.client.HTTPConnection(host, int(port), timeout=60)
     body = json.dumps({"environment": DEMO_ENVIRONMENT, "robot": robot})
@@ -259,7 +265,8 @@ def _timed_request(host_port: str, robot: str) -> float:
     connection.close()
     if response.status != 200:
         raise RuntimeError(f"map request for {robot} answered {response.status}")
-    return elapsed
+    server = float(response.getheader("Server-Timing").split("dur=")[1])
+    return 1000 * elapsed, server
 
 
 def _iri(text: str):

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import atexit
+import time
 from collections.abc import Mapping
 from typing import Any
 
-from flask import Flask, current_app, jsonify, request
+from flask import Flask, current_app, g, jsonify, request
 
 import kb
 from kb.errors import Forbidden, Unauthorized
@@ -90,9 +91,19 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
 
     @app.before_request
     def name_the_client():
+        g.started = time.perf_counter()
         # Public queries are shared out per client (kb.sparql.admission).
         QUERY_CLIENT.set(client_name(current_kb(), request.headers.get("Authorization"),
                                      request.remote_addr))
+
+    @app.after_request
+    def server_timing(response):
+        # The application's own time (W3C Server-Timing), until the answer starts: what a
+        # client's clock adds (connection, queueing in the server) is not in it.
+        started = g.get("started")
+        if started is not None:
+            response.headers["Server-Timing"] = f"app;dur={1000 * (time.perf_counter() - started):.2f}"
+        return response
 
     @app.get("/openapi.json")
     def openapi():

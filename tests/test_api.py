@@ -180,6 +180,14 @@ def test_a_map_request_answers_the_maps_and_their_links(stocked):
         assert set(entry["links"]) >= {"self", "pgm", "yaml", "png", "zip"}
 
 
+def test_every_answer_says_the_application_s_own_time(stocked):
+    # W3C Server-Timing, which benchmarks/scale.py reads as the server time of a request.
+    for response in (request_maps(stocked, environment="room", robot="rover"),
+                     request_maps(stocked, environment="nowhere", robot="rover"), stocked.get("/healthz")):
+        name, duration = response.headers["Server-Timing"].split(";dur=")
+        assert name == "app" and float(duration) >= 0
+
+
 def test_downloads_carry_their_hash_and_are_immutable(stocked):
     answer = request_maps(stocked, environment="room", robot="rover").get_json()
     localization = next(e for e in answer["maps"] if e["kind"] == "localization")
