@@ -77,11 +77,23 @@ from urllib.parse import urlencode, urlsplit
 from rdflib import BNode, Literal, URIRef
 
 from kb.errors import BadInput, QueryTimeout, RoboEarthError, StoreUnavailable
-from kb.sparql.checks import check_public_query, is_update, names_an_iri_in, refuse_update
+from kb.sparql.checks import (
+    check_public_query,
+    is_update,
+    names_an_iri_in,
+    refuse_update,
+)
 from kb.sparql.named import substituted
 from kb.sparql.results import GRAPH, SOLUTIONS, Answer, Negotiated, not_acceptable_for
 from kb.store.base import Binding, QueryResult, Rows, Term, Triple
-from kb.store.oxigraph import binding_text, check_iri, convert_answer, ntriples_text, parse_rdf, query_kind
+from kb.store.oxigraph import (
+    binding_text,
+    check_iri,
+    convert_answer,
+    ntriples_text,
+    parse_rdf,
+    query_kind,
+)
 
 #: The graph of the service's own state: the shared generation. Not knowledge: it is left
 #: out of :meth:`SparqlHttpStore.graph_names` and of exports.
@@ -592,7 +604,7 @@ class _LoopConnections:
                 owner, reader, writer = self._idle.pop()
                 if owner is loop and not writer.is_closing():
                     return reader, writer
-                _close_quietly(writer)
+                _close_on_its_loop(owner, writer)
         return None
 
     def give_back(self, loop, reader, writer) -> None:
@@ -605,8 +617,8 @@ class _LoopConnections:
     def clear(self) -> None:
         with self._lock:
             idle, self._idle = self._idle, []
-        for _, _, writer in idle:
-            _close_quietly(writer)
+        for loop, _, writer in idle:
+            _close_on_its_loop(loop, writer)
 
 
 class _LoopStream:
@@ -676,7 +688,7 @@ class _LoopStream:
 
     def discard(self) -> None:
         """Close the connection (an answer abandoned half-read is never reused)."""
-        _close_quietly(self._writer)
+        _close_on_its_loop(self._loop, self._writer)
 
 
 class _BadResponse(Exception):
@@ -713,10 +725,21 @@ async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]
     return status, headers
 
 
-def _close_quietly(writer: asyncio.StreamWriter) -> None:
+def _close_on_its_loop(loop: asyncio.AbstractEventLoop, writer: asyncio.StreamWriter) -> None:
+    """Close a loop connection from any thread: a transport is closed on its own loop
+    (through the loop's thread-safe call from another thread: ``close`` at the server's
+    shutdown runs in an executor thread). One whose loop has closed is left to be
+    collected with it."""
     try:
+        running = asyncio.get_running_loop()
+    except RuntimeError:
+        running = None
+    if running is loop:
         writer.close()
-    except RuntimeError:  # its loop has closed; the socket goes with it
+        return
+    try:
+        loop.call_soon_threadsafe(writer.close)
+    except RuntimeError:  # that loop is closed
         pass
 
 
