@@ -32,6 +32,7 @@ import tempfile
 import threading
 import time
 import urllib.parse
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -42,7 +43,14 @@ from rdflib.namespace import PROV, RDF, RDFS, XSD  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 from kb.vocab import RE, ROBOEARTH, SRDL2_COMP  # noqa: E402
-from tests.live_server import descendants, free_port, query_workers, rss_mib, running_server, wait_until_up  # noqa: E402
+from tests.live_server import (  # noqa: E402
+    descendants,
+    free_port,
+    query_workers,
+    rss_mib,
+    running_server,
+    wait_until_up,
+)
 
 MAPS = 10_000
 OXIGRAPH = Path(sys.executable).with_name("oxigraph")
@@ -149,6 +157,7 @@ def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float
     the rate but in the latency."""
     latencies: list[list[float]] = [[] for _ in range(clients)]
     errors = [0] * clients
+    kinds: list[list[int]] = [[] for _ in range(clients)]
     stop_at = time.monotonic() + seconds
 
     def client(index: int) -> None:
@@ -168,6 +177,7 @@ def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float
                 latencies[index].append(time.monotonic() - started)
                 if response.status != 200 or b'"bindings":[{' not in body:
                     errors[index] += 1
+                    kinds[index].append(response.status)
         finally:
             connection.close()
 
@@ -180,6 +190,9 @@ def load(host_port: str, path: str, clients: int, seconds: float) -> tuple[float
     elapsed = time.monotonic() - began
     everything = [latency for per_client in latencies for latency in per_client]
     answered = len(everything) - sum(errors)
+    statuses = Counter(status for per_client in kinds for status in per_client)
+    if statuses:
+        print(f"  non-answers by status: {dict(statuses)}", flush=True)
     return answered / elapsed, 1000 * statistics.median(everything), sum(errors)
 
 

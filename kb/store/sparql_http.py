@@ -112,6 +112,7 @@ _ACCEPT_ROWS = {GRAPH: "application/n-triples", SOLUTIONS: "application/sparql-r
 _ACCEPT_LINES = {GRAPH: "application/n-triples", SOLUTIONS: "text/tab-separated-values"}
 _XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
 _CHUNK = 64 * 1024
+_FORM = "application/x-www-form-urlencoded"
 
 
 class SparqlHttpStore:
@@ -275,34 +276,43 @@ class SparqlHttpStore:
             await asyncio.get_running_loop().run_in_executor(None, lambda: self.engine)
         query = self._public_query(text, formats, row_limit, time_limit, default_graphs,
                                    named_graphs, base_iri)
-        body = urlencode(query.fields, doseq=True).encode("utf-8")
-        connections = self._loop_pools[self.query_url]
+        if self.engine == "oxigraph":
+            # The protocol's direct POST: the text as the body, the dataset in the URL (the
+            # form's percent-encoding of a query text costs ~80 us of Python).
+            fields = {name: value for name, value in query.fields.items() if name != "query"}
+            body = query.fields["query"].encode("utf-8")
+            request = (urlencode(fields, doseq=True), "application/sparql-query", body)
+        else:
+            request = ("", _FORM, urlencode(query.fields, doseq=True).encode("utf-8"))
+        stream = None
         try:
-            status, media_type, stream = await connections.post(body, query.accept, query.deadline)
-        except TimeoutError:
-            raise QueryTimeout("the query ran past the time limit and was stopped") from None
-        except (OSError, _BadResponse) as error:
-            raise StoreUnavailable(f"the store at {self.query_url} cannot be reached: {error}") from None
-        try:
-            if status >= 400:
-                message = (await stream.read_all(query.deadline))[:400].decode("utf-8", "replace").strip()
-                try:
-                    _raise_refusal(self.query_url, status, message)
-                except BadInput as error:
-                    raise query.refused(error) from None
-            max_lines = query.line_limit(media_type)
-            answer_body = await stream.read_limited(max_lines, query.deadline)
+            # One timer for the whole exchange (asyncio.timeout cancels this task at the
+            # deadline): the request, the engine's first bytes and every chunk after.
+            async with asyncio.timeout(max(0.0, query.deadline - time.monotonic())):
+                status, media_type, stream = await self._loop_pools[self.query_url].post(
+                    *request, query.accept)
+                if status >= 400:
+                    message = (await stream.read_limited(None))[:400].decode("utf-8", "replace").strip()
+                    try:
+                        _raise_refusal(self.query_url, status, message)
+                    except BadInput as error:
+                        raise query.refused(error) from None
+                max_lines = query.line_limit(media_type)
+                answer_body = await stream.read_limited(max_lines)
         except _TooManyLines:
             stream.discard()
             raise query.too_many_rows() from None
         except TimeoutError:
-            stream.discard()
+            if stream is not None:
+                stream.discard()
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
         except (OSError, _BadResponse) as error:
-            stream.discard()
-            raise StoreUnavailable(f"the store at {self.query_url} failed while answering: {error}") from None
+            if stream is not None:
+                stream.discard()
+            raise StoreUnavailable(f"the store at {self.query_url} failed: {error}") from None
         except BaseException:
-            stream.discard()
+            if stream is not None:
+                stream.discard()
             raise
         stream.release()
         return query.answer(media_type, answer_body)
@@ -556,31 +566,33 @@ class _LoopConnections:
         self._idle: list[tuple[asyncio.AbstractEventLoop, asyncio.StreamReader, asyncio.StreamWriter]] = []
         self._lock = threading.Lock()
 
-    async def post(self, body: bytes, accept: str, deadline: float) -> tuple[int, str, _LoopStream]:
-        """Send ``body`` as a form POST; the answer's status, media type and body stream.
+    async def post(self, query_string: str, content_type: str, body: bytes,
+                   accept: str) -> tuple[int, str, _LoopStream]:
+        """POST ``body`` (of ``content_type``) to the endpoint with ``query_string`` added
+        to its URL; the answer's status, media type and body stream. The caller bounds
+        the time (``asyncio.timeout``).
 
         Raises
         ------
-        TimeoutError
-            No answer began before ``deadline``.
         OSError, _BadResponse
             The engine could not be reached, or answered with something other than HTTP/1.x.
         """
-        request = (f"POST {self._path} HTTP/1.1\r\nHost: {self._host_header}\r\n"
-                   f"Content-Type: application/x-www-form-urlencoded\r\nAccept: {accept}\r\n"
+        path = self._path if not query_string else \
+            f"{self._path}{'&' if '?' in self._path else '?'}{query_string}"
+        request = (f"POST {path} HTTP/1.1\r\nHost: {self._host_header}\r\n"
+                   f"Content-Type: {content_type}\r\nAccept: {accept}\r\n"
                    f"Content-Length: {len(body)}\r\n\r\n").encode("latin-1") + body
         loop = asyncio.get_running_loop()
         reused = self._take(loop)
         for connection in ((reused, None) if reused is not None else (None,)):
             fresh = connection is None
             if fresh:
-                connection = await _before(deadline, asyncio.open_connection(
-                    self._host, self._port, ssl=self._ssl or None))
+                connection = await asyncio.open_connection(self._host, self._port, ssl=self._ssl or None)
             reader, writer = connection
             try:
                 writer.write(request)
-                await _before(deadline, writer.drain())
-                status, headers = await _before(deadline, _read_head(reader))
+                await writer.drain()
+                status, headers = await _read_head(reader)
             except asyncio.IncompleteReadError:
                 writer.close()
                 if fresh:
@@ -633,15 +645,12 @@ class _LoopStream:
         self._keep = headers.get("connection", "").lower() != "close" and (self._chunked or self._left is not None)
         self._done = False
 
-    async def read_all(self, deadline: float) -> bytes:
-        return await self.read_limited(None, deadline)
-
-    async def read_limited(self, max_lines: int | None, deadline: float) -> bytes:
-        """The whole body; past ``max_lines`` lines :class:`_TooManyLines`, past
-        ``deadline`` ``TimeoutError`` (the caller then discards the connection)."""
+    async def read_limited(self, max_lines: int | None) -> bytes:
+        """The whole body; past ``max_lines`` lines (if given) :class:`_TooManyLines`
+        (the caller then discards the connection)."""
         chunks, lines = [], 0
         while True:
-            chunk = await _before(deadline, self._next())
+            chunk = await self._next()
             if not chunk:
                 return b"".join(chunks)
             lines += chunk.count(b"\n")
@@ -693,11 +702,6 @@ class _LoopStream:
 
 class _BadResponse(Exception):
     """The engine's answer is not HTTP/1.x as this client reads it."""
-
-
-async def _before(deadline: float, awaitable):
-    """``awaitable``'s result, or ``TimeoutError`` once ``deadline`` passes."""
-    return await asyncio.wait_for(awaitable, max(0.0, deadline - time.monotonic()))
 
 
 async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]:
