@@ -389,7 +389,7 @@ class SparqlHttpStore:
         return fields
 
     def _send(self, url: str, fields: dict | bytes, accept: str, *, timeout: float | None = None,
-              content_type: str = "application/x-www-form-urlencoded") -> _Response:
+              content_type: str = _FORM) -> _Response:
         """POST ``fields`` (form-encoded) or a ready body of ``content_type`` to ``url``."""
         body = fields if isinstance(fields, bytes) else urlencode(fields, doseq=True).encode("utf-8")
         try:
