@@ -396,3 +396,58 @@ def test_an_engine_that_never_answers_is_a_store_timeout():
             store.close()
     assert caught.value.code == "store_timeout" and caught.value.status == 503
     assert url in caught.value.message
+
+
+#: What Oxigraph server sends when its time limit stops a query it has begun answering.
+_BROKEN_OFF = (b"HTTP/1.1 200 OK\r\nServer: Oxigraph/0.5\r\nContent-Type: %s\r\nContent-Length: %d\r\n\r\n")
+
+
+def _scripted_answer(media_type: bytes, body: bytes) -> bytes:
+    return _BROKEN_OFF % (media_type, len(body)) + body
+
+
+@pytest.mark.parametrize("ending, code", [(b"The SPARQL operation has been cancelled", "query_timeout"),
+                                          (b"", "store_unavailable")])
+def test_an_answer_the_engine_broke_off_is_the_store_s_failure(ending, code):
+    """Oxigraph server sends 200 and the answer's head before its time limit stops a query,
+    then a line saying so: the service's own query fails as the store's fault (503), not
+    as a caller's bad input or a parse error."""
+    from kb.store.sparql_http import SparqlHttpStore
+    from tests.test_store_loop_client import ScriptedEngine
+
+    json = b"application/sparql-results+json"
+    engine = ScriptedEngine([(_scripted_answer(json, b'{"head":{},"boolean":true}'), False),
+                             (_scripted_answer(json, b'{"head":{"vars":["s"]},"results":{"bindings":[' + ending),
+                              False)])
+    store = SparqlHttpStore(engine.url)
+    try:
+        with pytest.raises(RoboEarthError) as caught:
+            store.query("SELECT ?s WHERE { ?s ?p ?o }")
+    finally:
+        store.close()
+        engine.close()
+    assert caught.value.code == code and caught.value.status == 503
+
+
+@pytest.mark.parametrize("media_type, head", [(b"text/tab-separated-values", b"?s\n<http://x/a>\n"),
+                                              (b"application/n-triples", b"<http://x/a> <http://x/p> <http://x/b> .\n")])
+def test_a_public_answer_the_engine_broke_off_is_a_timeout_not_a_row(media_type, head):
+    """The public answer, whatever its format: the engine's line is never handed to the
+    caller as a row (or as text the converter chokes on)."""
+    from kb.sparql.results import negotiate
+    from kb.store.sparql_http import SparqlHttpStore
+    from tests.test_store_loop_client import ScriptedEngine
+
+    engine = ScriptedEngine([
+        (_scripted_answer(b"application/sparql-results+json", b'{"head":{},"boolean":true}'), False),
+        (_scripted_answer(media_type, head + b"The SPARQL operation has been cancelled"), False)])
+    store = SparqlHttpStore(engine.url)
+    try:
+        with pytest.raises(RoboEarthError) as caught:
+            store.answer("SELECT ?s WHERE { ?s ?p ?o }", formats=negotiate("text/tab-separated-values, "
+                                                                           "application/n-triples", ()),
+                         row_limit=100, time_limit=10)
+    finally:
+        store.close()
+        engine.close()
+    assert caught.value.code == "query_timeout"

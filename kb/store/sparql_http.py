@@ -36,9 +36,10 @@ one update request   one transaction (repeatable     one commit at the end of th
                      read: readers never see half)   a request that fails half-way may
                                                      leave its first operations applied
 query time limit     ``--timeout-s`` of the server   ``MaxQueryExecutionTime`` in
-                     (the query is stopped)          ``virtuoso.ini`` (the engine may
-                                                     answer partially: the service's own
-                                                     deadline is the socket timeout)
+                     (the query is stopped; an       ``virtuoso.ini`` (the engine may
+                     answer begun is 200 ending in   answer partially: the service's own
+                     a line that says so, read as    deadline is the socket timeout)
+                     a timeout: :func:`_whole`)
 result formats       standard TSV, JSON, N-Triples   JSON with ``typed-literal``, ASK as a
                                                      row ``__ASK_RETVAL``; TSV not
                                                      standard, so answers come as JSON
@@ -113,6 +114,8 @@ _ACCEPT_LINES = {GRAPH: "application/n-triples", SOLUTIONS: "text/tab-separated-
 _XSD_STRING = "http://www.w3.org/2001/XMLSchema#string"
 _CHUNK = 64 * 1024
 _FORM = "application/x-www-form-urlencoded"
+#: How Oxigraph server ends an answer it has begun when its time limit stops the query.
+_CANCELLED = b"The SPARQL operation has been cancelled"
 
 
 class SparqlHttpStore:
@@ -228,10 +231,13 @@ class SparqlHttpStore:
             text = substituted(text, {name: binding_text(value) for name, value in bindings.items()})
         fields = self._dataset(union_default_graph, default_graphs, named_graphs)
         response = self._send(self.query_url, {"query": text, **fields}, self._accept(text, _ACCEPT_ROWS))
-        body = _read_all(response)
-        if _media_type(response) == "application/n-triples":
-            return parse_rdf(body, "ntriples")
-        return _solutions_from_json(body)
+        body = _whole(_read_all(response))
+        try:
+            if _media_type(response) == "application/n-triples":
+                return parse_rdf(body, "ntriples")
+            return _solutions_from_json(body)
+        except (ValueError, BadInput):
+            raise StoreUnavailable(f"the store at {self.query_url} broke off its answer") from None
 
     def _select(self, text: str, *, union: bool) -> Rows:
         result = self.query(text, union_default_graph=union)
@@ -458,6 +464,7 @@ class _PublicQuery:
 
     def answer(self, media_type: str, body: bytes) -> Answer:
         """The caller's answer from the engine's ``body`` in ``media_type``."""
+        body = _whole(body)
         if media_type == "application/n-triples":
             return convert_answer(body, GRAPH, self.formats[GRAPH])
         name = self.formats[SOLUTIONS]
@@ -769,6 +776,15 @@ def _apart(triples: list[Triple], index: int) -> list[Triple]:
     def relabel(term):
         return BNode(f"{term}g{index}") if isinstance(term, BNode) else term
     return [(relabel(s), p, relabel(o)) for s, p, o in triples]
+
+
+def _whole(body: bytes) -> bytes:
+    """``body``, unless the engine broke it off: Oxigraph server has sent 200 and the
+    answer's head before its own time limit stops a query, and then ends the body with a
+    line saying so (which no answer in any format ends with)."""
+    if body.rstrip().endswith(_CANCELLED):
+        raise QueryTimeout("the query ran past the time limit and was stopped")
+    return body
 
 
 def _media_type(response: _Response) -> str:
