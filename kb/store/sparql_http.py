@@ -6,7 +6,11 @@ update endpoint. Connections are kept alive in a small pool of the standard libr
 Oxigraph server, a request costs 0.24 ms that way against 0.77 ms through urllib3's pool
 (1.4 ms when urllib3 streams), and the per-request cost is what limits the service's
 throughput. Public answers are read from the socket in chunks, counted and cut off at the
-row limit or the deadline while the engine is still sending them.
+row limit or the deadline while the engine is still sending them. Under the production
+server (``server.asgi``) public queries take a second client, on the event loop
+(:meth:`SparqlHttpStore.answer_async`, :class:`_LoopConnections`: asyncio streams, the
+protocol's direct POST to Oxigraph server, one timer per exchange): 0.16 ms of the
+service's CPU per short query there, against 0.26 ms through ``http.client`` in a thread.
 
 Every write the service makes is one update request, so one transaction of the engine:
 the drops and inserts of a replaced graph, and the new *shared generation*, a triple in
