@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from contextlib import nullcontext
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TypeVar
@@ -235,10 +236,9 @@ class KnowledgeBase:
                                      named_graphs=named_graphs, **limits)
 
         if isinstance(self.store, SparqlHttpStore):
-            if self._admission is None:  # query_workers = 0: no admission
-                return await self.store.answer_async(text, formats=formats, default_graphs=default_graphs,
-                                                     named_graphs=named_graphs, **limits)
-            async with self._admission.admitted_async():  # the store's clock starts inside
+            # The store's clock starts inside the place (query_workers = 0: no admission).
+            admitted = self._admission.admitted_async() if self._admission is not None else nullcontext()
+            async with admitted:
                 return await self.store.answer_async(text, formats=formats, default_graphs=default_graphs,
                                                      named_graphs=named_graphs, **limits)
         workers = self._worker_pool()

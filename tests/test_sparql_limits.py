@@ -316,13 +316,18 @@ def test_a_pool_refuses_work_after_close(tmp_path):
     assert raised.value.code == "closed"
 
 
-def test_a_query_that_hoards_memory_is_stopped(tmp_path):
-    # Sorting 10^8 rows needs gigabytes before the first row; the limit here is 150 MiB.
+def _hoarding(tmp_path) -> tuple[str, KnowledgeBase]:
+    """A query that sorts 10^8 rows (gigabytes before the first row), and a knowledge base
+    with one worker whose memory limit is 150 MiB."""
     hoarder = ("SELECT ?w ?x ?y ?z WHERE { "
                + " ".join(f"VALUES ?{v} {{ {_HUNDRED} }}" for v in "wxyz") + " } ORDER BY ?z ?y ?x ?w")
-    knowledge_base = KnowledgeBase(Settings.load(
+    return hoarder, KnowledgeBase(Settings.load(
         {"data": str(tmp_path / "data"), "query_time_limit": 20.0, "query_workers": 1,
          "query_memory_limit": 150}, environ={}))
+
+
+def test_a_query_that_hoards_memory_is_stopped(tmp_path):
+    hoarder, knowledge_base = _hoarding(tmp_path)
     try:
         assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
         started = time.monotonic()
@@ -404,11 +409,7 @@ def test_a_query_whose_caller_goes_away_on_the_event_loop_ends_its_work(tmp_path
 def test_a_query_that_hoards_memory_is_stopped_on_the_event_loop(tmp_path):
     import asyncio
 
-    hoarder = ("SELECT ?w ?x ?y ?z WHERE { "
-               + " ".join(f"VALUES ?{v} {{ {_HUNDRED} }}" for v in "wxyz") + " } ORDER BY ?z ?y ?x ?w")
-    knowledge_base = KnowledgeBase(Settings.load(
-        {"data": str(tmp_path / "data"), "query_time_limit": 20.0, "query_workers": 1,
-         "query_memory_limit": 150}, environ={}))
+    hoarder, knowledge_base = _hoarding(tmp_path)
     try:
         async def scenario():
             with pytest.raises(QueryTooLarge) as raised:
