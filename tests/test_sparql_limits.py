@@ -19,17 +19,19 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from pathlib import Path
 
 import pytest
 from rdflib import Literal, URIRef
 
+import kb
 from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, ServiceBusy
-from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.knowledge import KnowledgeBase
-from kb.sparql.workers import QueryJob, QueryWorkerPool
-from kb.sparql.results import negotiate
+from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo
 from kb.service.requests import MapRequest, map_service
 from kb.settings import Settings
+from kb.sparql.results import negotiate
+from kb.sparql.workers import QueryJob, QueryWorkerPool
 from tests.live_server import alive, descendants, query_workers, rss_mib, running_server
 
 TIME_LIMIT = 2.0
@@ -295,6 +297,21 @@ def test_the_pool_kills_a_runaway_replaces_it_and_closes_cleanly(tmp_path):
     finally:
         knowledge_base.close()
     assert not alive(second)
+
+
+def test_a_worker_runs_the_servers_own_code_from_any_working_directory(tmp_path, monkeypatch):
+    """A worker is ``python -m kb.sparql.workers`` run from the folder that holds the
+    server's ``kb`` package, so a source tree needs no PYTHONPATH (the tests set one)."""
+    monkeypatch.delenv("PYTHONPATH", raising=False)
+    monkeypatch.chdir(tmp_path)
+    knowledge_base = KnowledgeBase(Settings.load({"data": str(tmp_path / "data"), "query_workers": 1},
+                                                 environ={}))
+    try:
+        assert knowledge_base.public_answer("ASK {}").body.endswith(b"true}")
+        (worker,) = knowledge_base._worker_pool().worker_pids()
+        assert Path(f"/proc/{worker}/cwd").resolve() == Path(kb.__file__).resolve().parent.parent
+    finally:
+        knowledge_base.close()
 
 
 def test_the_in_memory_store_answers_in_thread(knowledge_base):

@@ -440,7 +440,7 @@ def _worker_failed(error: OSError) -> RoboEarthError:
 
 
 # The directory that holds the ``kb`` package.
-_ROOT = str(Path(__file__).resolve().parent.parent)
+_ROOT = str(Path(__file__).resolve().parents[2])
 
 
 def _write_frame(pipe, payload: bytes) -> None:
