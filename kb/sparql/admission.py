@@ -21,8 +21,8 @@ import asyncio
 import math
 import threading
 from collections import Counter, deque
-from collections.abc import AsyncIterator, Iterator
-from contextlib import asynccontextmanager, contextmanager
+from collections.abc import Iterator
+from contextlib import contextmanager
 from contextvars import ContextVar
 
 from kb.errors import RoboEarthError, ServiceBusy
@@ -36,8 +36,26 @@ QUERY_CLIENT: ContextVar[str] = ContextVar("query_client", default="local")
 RETRY_AFTER = 1
 
 
+class _Waiter:
+    """One query in the queue: a thread's (``loop`` None) or a coroutine's."""
+
+    __slots__ = ("client", "future", "granted", "loop", "thread")
+
+    def __init__(self, client: str, loop: asyncio.AbstractEventLoop | None) -> None:
+        self.client = client
+        self.granted = False  #: a place was handed to it (it holds it from then on)
+        self.loop = loop
+        self.future = loop.create_future() if loop is not None else None
+        self.thread = threading.get_ident()  #: the thread it waits on (its loop's)
+
+
 class Admission:
     """At most ``size`` public queries at once, ``queue_size`` more waiting (thread-safe).
+
+    A place that is given back is handed to the first query in the queue whose client is
+    under its share, and only that query is woken: on its own event loop directly when
+    the place is given back on that loop's thread (no wake-up through the loop's pipe),
+    else through ``call_soon_threadsafe``; a thread through the gate's condition.
 
     Parameters
     ----------
@@ -64,10 +82,9 @@ class Admission:
         self._what = what
         self._changed = threading.Condition()
         self._closed = False
-        self._waiting: deque[tuple[object, str]] = deque()  # (ticket, client), first come first
+        self._waiting: deque[_Waiter] = deque()  # first come first
         self._held: Counter[str] = Counter()  # client -> places it holds
-        # Waiting coroutines, woken through their own event loop (ticket -> (loop, event)).
-        self._async_waiters: dict[object, tuple[asyncio.AbstractEventLoop, asyncio.Event]] = {}
+        self._taken = 0  # places held, by every client
 
     @contextmanager
     def admitted(self, client: str | None = None) -> Iterator[None]:
@@ -88,59 +105,52 @@ class Admission:
         finally:
             self._release(client)
 
-    @asynccontextmanager
-    async def admitted_async(self, client: str | None = None) -> AsyncIterator[None]:
-        """:meth:`admitted` for a coroutine: it waits for its place without holding a
-        thread (or the event loop), in the same queue as the threads."""
-        client = QUERY_CLIENT.get() if client is None else client
-        await self._admit_async(client)
-        try:
-            yield
-        finally:
-            self._release(client)
+    def admitted_async(self, client: str | None = None) -> _AsyncPlace:
+        """:meth:`admitted` for a coroutine (``async with``): it waits for its place
+        without holding a thread (or the event loop), in the same queue as the threads."""
+        return _AsyncPlace(self, QUERY_CLIENT.get() if client is None else client)
 
     def close(self) -> None:
         """Refuse every query from now on; those waiting are refused at once."""
         with self._changed:
             self._closed = True
-            self._notify()
+            waiting, self._waiting = self._waiting, deque()
+            for waiter in waiting:
+                self._wake(waiter)
+            self._changed.notify_all()
 
     def _admit(self, client: str) -> None:
-        ticket = object()
         with self._changed:
-            if self._take_or_queue(ticket, client):
+            waiter = self._take_or_queue(client, None)
+            if waiter is None:
                 return
             try:
-                while True:
+                while not waiter.granted:
+                    self._check_open()
                     self._changed.wait()
-                    if self._may_leave_queue(ticket, client):
-                        return
-            finally:
-                self._leave_queue(ticket)
+            except BaseException:
+                self._give_up(waiter)
+                raise
 
     async def _admit_async(self, client: str) -> None:
-        ticket = object()
-        with self._changed:  # held for microseconds by anyone: no need to leave the loop
-            if self._take_or_queue(ticket, client):
-                return
-            woken = asyncio.Event()
-            self._async_waiters[ticket] = (asyncio.get_running_loop(), woken)
+        # The lock is held for microseconds by anyone: no need to leave the loop for it.
+        with self._changed:
+            waiter = self._take_or_queue(client, asyncio.get_running_loop())
+        if waiter is None:
+            return
         try:
-            while True:
-                await woken.wait()
-                woken.clear()
-                with self._changed:
-                    if self._may_leave_queue(ticket, client):
-                        return
-        finally:
+            await waiter.future
+            if not waiter.granted:  # woken by close()
+                self._check_open()
+        except BaseException:  # its caller went away (cancelled), or the gate closed
             with self._changed:
-                del self._async_waiters[ticket]
-                self._leave_queue(ticket)
+                self._give_up(waiter)
+            raise
 
     # -- the gate's state (every method below runs with self._changed held) --------------
 
-    def _take_or_queue(self, ticket: object, client: str) -> bool:
-        """Take a place for ``client`` (True), or queue ``ticket`` for one (False).
+    def _take_or_queue(self, client: str, loop: asyncio.AbstractEventLoop | None) -> _Waiter | None:
+        """Take a place for ``client`` (``None``), or queue a waiter for one.
 
         Raises
         ------
@@ -148,10 +158,12 @@ class Admission:
             The queue, or this client's share of it, is full.
         """
         self._check_open()
-        if self._may_take(client, ahead_of=len(self._waiting)):
+        if (self._taken < self.size and self._held[client] < self.places_per_client
+                and self._first_eligible() is None):
             self._held[client] += 1
-            return True
-        mine = sum(1 for _, waiting in self._waiting if waiting == client)
+            self._taken += 1
+            return None
+        mine = sum(1 for waiter in self._waiting if waiter.client == client)
         if len(self._waiting) >= self.queue_size or mine >= self.waiting_per_client:
             raise ServiceBusy(
                 f"all {self.size} {self._what} are busy and "
@@ -160,53 +172,95 @@ class Admission:
                    f"this client holds its {self.waiting_per_client} places in the queue")
                 + "; try again later (settings ROBOEARTH_QUERY_QUEUE, ROBOEARTH_QUERY_CLIENT_SHARE)",
                 code="query_queue_full", retry_after=RETRY_AFTER)
-        self._waiting.append((ticket, client))
-        return False
+        waiter = _Waiter(client, loop)
+        self._waiting.append(waiter)
+        return waiter
 
-    def _may_leave_queue(self, ticket: object, client: str) -> bool:
-        """After a wake-up: take a place for the queued ``ticket`` if it is its turn."""
-        self._check_open()
-        position = next(index for index, (waiting, _) in enumerate(self._waiting) if waiting is ticket)
-        if self._may_take(client, ahead_of=position):
-            self._held[client] += 1
-            return True
-        return False
-
-    def _leave_queue(self, ticket: object) -> None:
-        self._waiting = deque(entry for entry in self._waiting if entry[0] is not ticket)
-        self._notify()
+    def _give_up(self, waiter: _Waiter) -> None:
+        """A waiter leaves without its query: its place, if it was handed one, goes on."""
+        if waiter.granted:
+            self._put_back(waiter.client)
+        elif waiter in self._waiting:
+            self._waiting.remove(waiter)
 
     def _release(self, client: str) -> None:
         with self._changed:
-            self._held[client] -= 1
-            if not self._held[client]:
-                del self._held[client]
-            if self._waiting:
-                self._notify()
+            self._put_back(client)
 
-    def _notify(self) -> None:
-        """Wake every waiting thread and coroutine to look at its turn."""
-        self._changed.notify_all()
-        for loop, woken in self._async_waiters.values():
-            try:
-                loop.call_soon_threadsafe(woken.set)
-            except RuntimeError:  # that loop is closed: its coroutine is gone with it
-                pass
+    def _put_back(self, client: str) -> None:
+        self._held[client] -= 1
+        if not self._held[client]:
+            del self._held[client]
+        self._taken -= 1
+        self._hand_on()
 
-    def _may_take(self, client: str, *, ahead_of: int) -> bool:
-        """Whether ``client`` may take a place now, no eligible query of the first
-        ``ahead_of`` waiting ones being before it (one whose client is at its share is
-        passed over)."""
-        if sum(self._held.values()) >= self.size:
+    def _hand_on(self) -> None:
+        """Hand the free places to the first waiters under their client's share."""
+        threads = False
+        while self._taken < self.size:
+            waiter = self._first_eligible()
+            if waiter is None:
+                break
+            self._waiting.remove(waiter)
+            self._held[waiter.client] += 1
+            self._taken += 1
+            waiter.granted = True
+            if waiter.loop is None:
+                threads = True
+            elif not self._wake(waiter):  # its loop is closed: its coroutine is gone
+                waiter.granted = False
+                self._held[waiter.client] -= 1
+                if not self._held[waiter.client]:
+                    del self._held[waiter.client]
+                self._taken -= 1
+        if threads:
+            self._changed.notify_all()
+
+    def _first_eligible(self) -> _Waiter | None:
+        """The first waiter whose client holds less than its share (others are passed over)."""
+        for waiter in self._waiting:
+            if self._held[waiter.client] < self.places_per_client:
+                return waiter
+        return None
+
+    @staticmethod
+    def _wake(waiter: _Waiter) -> bool:
+        """Wake a coroutine's waiter (a thread's wakes on the condition); False if its loop
+        is closed."""
+        if waiter.loop is None:
+            return True
+        try:
+            if waiter.thread == threading.get_ident():  # on its loop: no wake-up through its pipe
+                _settle(waiter.future)
+            else:
+                waiter.loop.call_soon_threadsafe(_settle, waiter.future)
+        except RuntimeError:
             return False
-        if self._held[client] >= self.places_per_client:
-            return False
-        return not any(self._held[waiting] < self.places_per_client
-                       for _, waiting in list(self._waiting)[:ahead_of])
+        return True
 
     def _check_open(self) -> None:
         if self._closed:
             raise RoboEarthError("the knowledge base is closed", code="closed")
+
+
+class _AsyncPlace:
+    """``async with admission.admitted_async(client)``: one place while the block runs."""
+
+    __slots__ = ("_admission", "_client")
+
+    def __init__(self, admission: Admission, client: str) -> None:
+        self._admission, self._client = admission, client
+
+    async def __aenter__(self) -> None:
+        await self._admission._admit_async(self._client)
+
+    async def __aexit__(self, *exc_info) -> None:
+        self._admission._release(self._client)
+
+
+def _settle(future: asyncio.Future) -> None:
+    if not future.done():
+        future.set_result(None)
 
 
 __all__ = ["QUERY_CLIENT", "RETRY_AFTER", "Admission"]
