@@ -722,25 +722,35 @@ class _BadResponse(Exception):
 
 
 async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]:
-    """The status and headers (lower-case names) of an HTTP/1.x answer."""
-    line = await reader.readline()
-    if not line:
-        raise asyncio.IncompleteReadError(b"", None)
-    parts = line.split(None, 2)
+    """The status and headers (lower-case names) of an HTTP/1.x answer, read in one go
+    (up to the reader's limit, 64 KiB).
+
+    Raises
+    ------
+    asyncio.IncompleteReadError
+        The connection ended before the first byte (an idle connection the engine closed).
+    _BadResponse
+        Anything else that is not an HTTP/1.x answer's head.
+    """
+    try:
+        head = await reader.readuntil(b"\r\n\r\n")
+    except asyncio.IncompleteReadError as error:
+        if error.partial:
+            raise _BadResponse("the engine closed the connection inside the headers") from None
+        raise
+    except asyncio.LimitOverrunError:
+        raise _BadResponse("the answer's headers are over 64 KiB") from None
+    status_line, *lines = head[:-4].split(b"\r\n")
+    parts = status_line.split(None, 2)
     if len(parts) < 2 or not parts[0].startswith(b"HTTP/1.") or not parts[1].isdigit():
-        raise _BadResponse(f"not an HTTP/1.x status line: {line[:60]!r}")
-    status = int(parts[1])
+        raise _BadResponse(f"not an HTTP/1.x status line: {status_line[:60]!r}")
+    if len(lines) > 100:
+        raise _BadResponse("more than 100 headers")
     headers: dict[str, str] = {}
-    while True:
-        line = await reader.readline()
-        if line in (b"\r\n", b"\n"):
-            break
-        if not line:
-            raise _BadResponse("the engine closed the connection inside the headers")
-        if len(headers) > 100:
-            raise _BadResponse("more than 100 headers")
+    for line in lines:
         name, _, value = line.decode("latin-1").partition(":")
         headers[name.strip().lower()] = value.strip()
+    status = int(parts[1])
     if status == 100:  # Continue: the real answer follows
         return await _read_head(reader)
     return status, headers
