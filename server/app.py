@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import atexit
+import codecs
 import time
 from collections.abc import Mapping
 from typing import Any
 
-from flask import Flask, current_app, g, jsonify, request
+from flask import Flask, Request, current_app, g, jsonify, request
+from werkzeug.datastructures import ImmutableMultiDict
+from werkzeug.utils import cached_property
 
 import kb
-from kb.errors import Forbidden, Unauthorized
+from kb.errors import BadInput, Forbidden, Unauthorized
 from kb.knowledge import KnowledgeBase
 from kb.service.descriptions import description_runner
 from kb.service.requests import map_service
@@ -43,6 +46,51 @@ def client_name(knowledge_base: KnowledgeBase, authorization: str | None, addres
     return f"address:{address}"
 
 
+class ServiceRequest(Request):
+    """Flask's request, with its URL parameters read faster, and a query string that is
+    not UTF-8 refused as the caller's error (werkzeug raises UnicodeDecodeError: a 500).
+
+    A query text in a URL is mostly percent-escapes, which :func:`urllib.parse.unquote`
+    decodes one by one in Python: 18 us for ``benchmarks/sparql.py``'s short SELECT, of
+    the 52 us reading its whole request took.
+    """
+
+    @cached_property
+    def args(self) -> ImmutableMultiDict:
+        """The parameters werkzeug reads (``parse_qsl``: fields split at ``&``, ``+`` a
+        space, percent-escapes decoded as UTF-8), decoded in C where the query string is
+        ASCII, every ``%`` starts an escape and the bytes are UTF-8; else werkzeug's own."""
+        try:
+            fields = self.query_string.decode("ascii").split("&")
+            return self.parameter_storage_class(
+                (_unescaped(name), _unescaped(value))
+                for name, _, value in (field.partition("=") for field in fields if field))
+        except ValueError:  # a % that escapes nothing, a byte that is not ASCII or not UTF-8
+            pass
+        try:
+            return super().args
+        except UnicodeDecodeError as error:
+            raise BadInput(f"the URL's query string is not valid UTF-8: {error}",
+                           code="bad_encoding") from None
+
+
+def _unescaped(text: str) -> str:
+    """``text`` with ``+`` as a space and its ``%XX`` escapes decoded as UTF-8.
+
+    Raises
+    ------
+    ValueError
+        A ``%`` not followed by two hex digits, or escapes that do not spell UTF-8.
+    """
+    text = text.replace("+", " ")
+    if "%" not in text:
+        return text
+    # Each %XX as \xXX, every other backslash doubled: the C escape decoder then turns the
+    # escapes, and only them, into bytes (and refuses a \x without two hex digits).
+    escaped = text.replace("\\", "\\\\").replace("%", "\\x").encode("ascii")
+    return codecs.escape_decode(escaped)[0].decode("utf-8")
+
+
 def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     """Build the application: defaults, then ``ROBOEARTH_*`` variables, then ``config``.
 
@@ -56,6 +104,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     setting_values = {key: value for key, value in config.items() if not key.isupper()}
 
     app = Flask(__name__)
+    app.request_class = ServiceRequest
     app.config.update(flask_keys)
     knowledge_base = ready if ready is not None else KnowledgeBase(Settings.load(setting_values))
     if ready is None:

@@ -30,11 +30,10 @@ from collections.abc import Mapping
 from typing import Any
 
 from a2wsgi import WSGIMiddleware
-from werkzeug.wrappers import Request
 
 from kb.errors import PayloadTooLarge, RoboEarthError
 from kb.sparql.admission import QUERY_CLIENT
-from server.app import client_name, create_app
+from server.app import ServiceRequest, client_name, create_app
 from server.errors import error_headers
 from server.sparql import (
     answer_headers,
@@ -97,7 +96,7 @@ async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -
             return True
     else:
         body = b""
-    request = Request(_environ(scope, headers, body))
+    request = ServiceRequest(_environ(scope, headers, body))
     status, response_headers, payload = 200, [], b""
     try:
         parameters, text = read_query_request(request)

@@ -62,6 +62,14 @@ def test_a_query_body_that_is_not_utf8_is_bad_encoding(client):
     refused(response, 400, "bad_encoding", "UTF-8")
 
 
+def test_a_query_string_that_is_not_utf8_is_bad_encoding(client):
+    # A raw byte in the URL (werkzeug's own reading raised UnicodeDecodeError: a 500).
+    response = client.get("/sparql", environ_overrides={"QUERY_STRING": "query=ASK%7B%7D&x=\xff"})
+    refused(response, 400, "bad_encoding", "UTF-8")
+    events = client.get("/api/events", environ_overrides={"QUERY_STRING": "environment=\xff"})
+    refused(events, 400, "bad_encoding", "query string")
+
+
 def test_two_queries_in_one_request_are_multiple_queries(client):
     refused(client.get("/sparql?query=ASK%7B%7D&query=ASK%7B%7D"), 400, "multiple_queries", "got 2")
     both = client.post("/sparql?query=ASK%7B%7D", data=b"ASK {}", content_type="application/sparql-query")
