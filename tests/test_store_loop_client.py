@@ -13,10 +13,11 @@ from __future__ import annotations
 import asyncio
 import socket
 import threading
+import time
 
 import pytest
 
-from kb.errors import QueryTimeout
+from kb.errors import BadInput, QueryTimeout
 from kb.sparql.results import negotiate
 from kb.store.sparql_http import SparqlHttpStore
 
@@ -24,8 +25,8 @@ TSV = b"?x\n\"one\"\n\"two\"\n"
 
 
 class ScriptedEngine:
-    """Answers each request with the next of ``replies`` (bytes of a whole HTTP answer,
-    or None: read the request and never answer), then closes the connection if the
+    """Answers each request with the next of ``replies`` (bytes of a whole HTTP answer, a
+    list of its pieces sent one by one, or None: read the request and never answer), then closes the connection if the
     reply says ``close_after``; counts the connections it accepted."""
 
     def __init__(self, replies):
@@ -62,7 +63,13 @@ class ScriptedEngine:
                 if reply is None:
                     threading.Event().wait(5)
                     return
-                connection.sendall(reply)
+                try:
+                    for piece in (reply if isinstance(reply, list) else [reply]):
+                        connection.sendall(piece)
+                        if isinstance(reply, list):
+                            time.sleep(0.01)  # a piece at a time: the client parses what it has
+                except (BrokenPipeError, ConnectionResetError):  # the client hung up mid-answer
+                    return
                 if close_after:
                     return
 
@@ -149,3 +156,46 @@ def test_an_engine_that_never_answers_is_a_timeout_at_the_querys_limit(engine_wi
 
     error, elapsed = asyncio.run(timed())
     assert error.code == "query_timeout" and 0.4 < elapsed < 3
+
+
+def _chunked(body: bytes, size: int, trailer: bytes = b"") -> list[bytes]:
+    """An answer in chunks of ``size`` bytes, cut into pieces that end anywhere (inside a
+    size line, a chunk, the last chunk's CRLF)."""
+    head = (b"HTTP/1.1 100 Continue\r\n\r\n"
+            b"HTTP/1.1 200 OK\r\nContent-Type: text/tab-separated-values\r\nTransfer-Encoding: chunked\r\n\r\n")
+    chunks = b"".join(b"%x\r\n%s\r\n" % (len(body[at:at + size]), body[at:at + size])
+                      for at in range(0, len(body), size))
+    whole = head + chunks + b"0\r\n" + trailer + b"\r\n"
+    return [whole[at:at + 7] for at in range(0, len(whole), 7)]
+
+
+def test_a_chunked_answer_in_pieces_after_a_continue_and_with_a_trailer_is_read_whole(engine_with):
+    engine = engine_with([(ASK, False), (_chunked(TSV, 5, b"X-Checksum: 1\r\nX-Rows: 2\r\n"), False),
+                          (_chunked(TSV, 64), False)])
+    store = SparqlHttpStore(engine.url)
+
+    async def two_queries():
+        try:
+            return [await _query(store), await _query(store)]
+        finally:
+            store.close()
+
+    first, second = asyncio.run(two_queries())
+    assert first.body == second.body == b"x\r\none\r\ntwo\r\n"
+    assert engine.connections == 2  # the second on the first's kept connection
+
+
+def test_a_chunked_answer_past_the_row_limit_is_refused_while_it_arrives(engine_with):
+    rows = b"?x\n" + b"".join(b'"%d"\n' % number for number in range(50))
+    engine = engine_with([(ASK, False), (_chunked(rows, 16), False)])
+    store = SparqlHttpStore(engine.url)
+
+    async def one_query():
+        try:
+            return await _query(store)  # a row limit of 10
+        finally:
+            store.close()
+
+    with pytest.raises(BadInput) as raised:
+        asyncio.run(one_query())
+    assert raised.value.code == "too_many_rows"

@@ -8,9 +8,10 @@ Oxigraph server, a request costs 0.24 ms that way against 0.77 ms through urllib
 throughput. Public answers are read from the socket in chunks, counted and cut off at the
 row limit or the deadline while the engine is still sending them. Under the production
 server (``server.asgi``) public queries take a second client, on the event loop
-(:meth:`SparqlHttpStore.answer_async`, :class:`_LoopConnections`: asyncio streams, the
-protocol's direct POST to Oxigraph server, one timer per exchange): 0.16 ms of the
-service's CPU per short query there, against 0.26 ms through ``http.client`` in a thread.
+(:meth:`SparqlHttpStore.answer_async`, :class:`_LoopConnections`: an asyncio protocol
+that parses answers from the connection's buffer, the protocol's direct POST to Oxigraph
+server, one timer per exchange): 0.16 ms of the service's CPU per short query there,
+against 0.26 ms through ``http.client`` in a thread.
 
 Every write the service makes is one update request, so one transaction of the engine:
 the drops and inserts of a replaced graph, and the new *shared generation*, a triple in
@@ -297,37 +298,37 @@ class SparqlHttpStore:
             request = (urlencode(fields, doseq=True), "application/sparql-query", body)
         else:
             request = ("", _FORM, urlencode(query.fields, doseq=True).encode("utf-8"))
-        stream = None
+        connection = None
         try:
             # One timer for the whole exchange (asyncio.timeout cancels this task at the
             # deadline): the request, the engine's first bytes and every chunk after.
             async with asyncio.timeout(max(0.0, query.deadline - time.monotonic())):
-                status, media_type, stream = await self._loop_pools[self.query_url].post(
+                status, media_type, connection = await self._loop_pools[self.query_url].post(
                     *request, query.accept)
                 if status >= 400:
-                    message = (await stream.read_limited(None))[:400].decode("utf-8", "replace").strip()
+                    message = (await connection.read_limited(None))[:400].decode("utf-8", "replace").strip()
                     try:
                         _raise_refusal(self.query_url, status, message)
                     except BadInput as error:
                         raise query.refused(error) from None
                 max_lines = query.line_limit(media_type)
-                answer_body = await stream.read_limited(max_lines)
+                answer_body = await connection.read_limited(max_lines)
         except _TooManyLines:
-            stream.discard()
+            connection.discard()
             raise query.too_many_rows() from None
         except TimeoutError:
-            if stream is not None:
-                stream.discard()
+            if connection is not None:
+                connection.discard()
             raise QueryTimeout("the query ran past the time limit and was stopped") from None
         except (OSError, _BadResponse) as error:
-            if stream is not None:
-                stream.discard()
+            if connection is not None:
+                connection.discard()
             raise StoreUnavailable(f"the store at {self.query_url} failed: {error}") from None
         except BaseException:
-            if stream is not None:
-                stream.discard()
+            if connection is not None:
+                connection.discard()
             raise
-        stream.release()
+        connection.release()
         return query.answer(media_type, answer_body)
 
     def _public_query(self, text: str, formats: Negotiated, row_limit: int, time_limit: float,
@@ -564,8 +565,11 @@ class _Connections:
 
 class _LoopConnections:
     """Keep-alive connections to one endpoint for coroutines of an event loop: HTTP/1.1
-    over asyncio streams, as much of it as a SPARQL engine's answers need (a status line,
-    headers, a body by ``Content-Length``, chunks or the connection's end).
+    as much of it as a SPARQL engine's answers need (a status line, headers, a body by
+    ``Content-Length``, chunks or the connection's end), parsed from the connection's own
+    buffer as the bytes arrive (:class:`_EngineConnection`, an asyncio protocol: no stream
+    reader between, whose calls per header line and per chunk were a third of the client's
+    cost).
 
     Connections belong to the loop that opened them; one found idle from another loop
     (a test's earlier ``asyncio.run``) is closed instead of used. As :class:`_Connections`,
@@ -580,14 +584,15 @@ class _LoopConnections:
         self._path = (parts.path or "/") + (f"?{parts.query}" if parts.query else "")
         self._host_header = parts.netloc
         self._size = size
-        self._idle: list[tuple[asyncio.AbstractEventLoop, asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self._idle: list[_EngineConnection] = []
         self._lock = threading.Lock()
 
     async def post(self, query_string: str, content_type: str, body: bytes,
-                   accept: str) -> tuple[int, str, _LoopStream]:
+                   accept: str) -> tuple[int, str, _EngineConnection]:
         """POST ``body`` (of ``content_type``) to the endpoint with ``query_string`` added
-        to its URL; the answer's status, media type and body stream. The caller bounds
-        the time (``asyncio.timeout``).
+        to its URL; the answer's status, media type and the connection to read its body
+        from (:meth:`_EngineConnection.read_limited`, then ``release`` or ``discard``).
+        The caller bounds the time (``asyncio.timeout``).
 
         Raises
         ------
@@ -604,143 +609,240 @@ class _LoopConnections:
         for connection in ((reused, None) if reused is not None else (None,)):
             fresh = connection is None
             if fresh:
-                connection = await asyncio.open_connection(self._host, self._port, ssl=self._ssl or None)
-            reader, writer = connection
+                _, connection = await loop.create_connection(
+                    lambda: _EngineConnection(self, loop), self._host, self._port, ssl=self._ssl or None)
             try:
-                writer.write(request)
-                await writer.drain()
-                status, headers = await _read_head(reader)
-            except asyncio.IncompleteReadError:
-                writer.close()
+                await connection.send(request)
+                status, headers = await connection.read_head()
+            except _ClosedBeforeAnswer:
+                connection.discard()
                 if fresh:
                     raise _BadResponse("the engine closed the connection before answering") from None
                 continue  # it closed the idle connection: once more, on a new one
             except (ConnectionError, _BadResponse):
-                writer.close()
+                connection.discard()
                 if fresh:
                     raise
                 continue
             except BaseException:
-                writer.close()
+                connection.discard()
                 raise
             media_type = headers.get("content-type", "").split(";")[0].strip().lower()
-            return status, media_type, _LoopStream(self, loop, reader, writer, headers)
+            return status, media_type, connection
         raise AssertionError("unreachable")
 
-    def _take(self, loop: asyncio.AbstractEventLoop):
+    def _take(self, loop: asyncio.AbstractEventLoop) -> _EngineConnection | None:
         with self._lock:
             while self._idle:
-                owner, reader, writer = self._idle.pop()
-                if owner is loop and not writer.is_closing():
-                    return reader, writer
-                _close_on_its_loop(owner, writer)
+                connection = self._idle.pop()
+                if connection.loop is loop and connection.usable():
+                    return connection
+                connection.discard()
         return None
 
-    def give_back(self, loop, reader, writer) -> None:
+    def give_back(self, connection: _EngineConnection) -> None:
         with self._lock:
             if len(self._idle) < self._size:
-                self._idle.append((loop, reader, writer))
+                self._idle.append(connection)
                 return
-        writer.close()
+        connection.discard()
 
     def clear(self) -> None:
         with self._lock:
             idle, self._idle = self._idle, []
-        for loop, _, writer in idle:
-            _close_on_its_loop(loop, writer)
+        for connection in idle:
+            connection.discard()
 
 
-class _LoopStream:
-    """The body of one answer on a :class:`_LoopConnections` connection."""
+class _ClosedBeforeAnswer(Exception):
+    """The connection ended before the first byte of an answer (an idle connection the
+    engine closed): the request may be sent once more."""
 
-    def __init__(self, pool: _LoopConnections, loop, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter, headers: dict[str, str]) -> None:
-        self._pool, self._loop, self._reader, self._writer = pool, loop, reader, writer
+
+class _EngineConnection(asyncio.Protocol):
+    """One connection of :class:`_LoopConnections`: what arrives is appended to one
+    buffer, and the answer is parsed from it; a coroutine waiting for more is woken by
+    the next bytes or the connection's end."""
+
+    def __init__(self, pool: _LoopConnections, loop: asyncio.AbstractEventLoop) -> None:
+        self.pool, self.loop = pool, loop
+        self.transport: asyncio.Transport | None = None
+        self._buffer = bytearray()
+        self._ended = False  # the engine closed its side (or the connection is lost)
+        self._waiter: asyncio.Future | None = None  # a coroutine waiting for bytes or the end
+        self._can_write: asyncio.Future | None = None  # set while the transport is paused
+        self._answered = False  # a byte of the current answer has arrived
+        self._chunked = False
+        self._left: int | None = None  # body bytes still to come, by Content-Length
+        self._keep = False
+        self._done = False
+
+    # -- asyncio's side -------------------------------------------------------------------
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        self._buffer += data
+        self._answered = True
+        self._wake()
+
+    def eof_received(self) -> bool:
+        self._ended = True
+        self._wake()
+        return False  # close the transport
+
+    def connection_lost(self, error) -> None:
+        self._ended = True
+        self._wake()
+        if self._can_write is not None and not self._can_write.done():
+            self._can_write.set_result(None)
+
+    def pause_writing(self) -> None:
+        self._can_write = self.loop.create_future()
+
+    def resume_writing(self) -> None:
+        if self._can_write is not None and not self._can_write.done():
+            self._can_write.set_result(None)
+        self._can_write = None
+
+    def _wake(self) -> None:
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    # -- the client's side ----------------------------------------------------------------
+
+    def usable(self) -> bool:
+        return not self._ended and self.transport is not None and not self.transport.is_closing()
+
+    async def send(self, request: bytes) -> None:
+        self._buffer.clear()
+        self._answered = self._done = False
+        self.transport.write(request)
+        if self._can_write is not None:  # a large request: wait until the kernel took it
+            await self._can_write
+            if self._ended:
+                raise ConnectionResetError("the engine closed the connection while the request was sent")
+
+    async def _more(self) -> None:
+        """Wait for more bytes; past the connection's end, :class:`_ClosedBeforeAnswer`
+        if no byte of the answer came, else :class:`_BadResponse`."""
+        if self._ended:
+            if not self._answered and not self._buffer:
+                raise _ClosedBeforeAnswer()
+            raise _BadResponse("the engine closed the connection inside an answer")
+        await self._wait()
+
+    async def read_head(self) -> tuple[int, dict[str, str]]:
+        """The status and headers (lower-case names) of the answer (a ``100 Continue``
+        skipped); its body is read next (:meth:`read_limited`)."""
+        while True:
+            end = self._buffer.find(b"\r\n\r\n")
+            while end < 0:
+                if len(self._buffer) > 65536:
+                    raise _BadResponse("the answer's headers are over 64 KiB")
+                await self._more()
+                end = self._buffer.find(b"\r\n\r\n")
+            head = bytes(self._buffer[:end])
+            del self._buffer[:end + 4]
+            status, headers = _parse_head(head)
+            if status != 100:
+                break
         self._chunked = "chunked" in headers.get("transfer-encoding", "").lower()
         length = headers.get("content-length")
         self._left = int(length) if length is not None and length.isdigit() and not self._chunked else None
         self._keep = headers.get("connection", "").lower() != "close" and (self._chunked or self._left is not None)
-        self._done = False
+        return status, headers
 
     async def read_limited(self, max_lines: int | None) -> bytes:
         """The whole body; past ``max_lines`` lines (if given) :class:`_TooManyLines`
         (the caller then discards the connection)."""
-        chunks, lines = [], 0
-        while True:
-            chunk = await self._next()
-            if not chunk:
-                return b"".join(chunks)
-            lines += chunk.count(b"\n")
-            if max_lines is not None and lines > max_lines:
-                raise _TooManyLines()
-            chunks.append(chunk)
-
-    async def _next(self) -> bytes:
-        if self._done:
-            return b""
         if self._chunked:
-            size_line = await self._reader.readline()
+            body = await self._read_chunks(max_lines)
+        else:
+            counted, lines = 0, 0
+            # By Content-Length, or to the connection's end; lines counted as they arrive.
+            while len(self._buffer) < self._left if self._left is not None else not self._ended:
+                if max_lines is not None:
+                    lines += self._buffer.count(b"\n", counted)
+                    counted = len(self._buffer)
+                    if lines > max_lines:
+                        raise _TooManyLines()
+                if self._left is not None:
+                    await self._more()
+                else:
+                    await self._wait()
+            size = self._left if self._left is not None else len(self._buffer)
+            body = bytes(self._buffer[:size])
+            del self._buffer[:size]
+            if max_lines is not None and body.count(b"\n") > max_lines:
+                raise _TooManyLines()
+        self._done = True
+        return body
+
+    async def _wait(self) -> None:
+        """Until more bytes arrive or the connection ends."""
+        self._waiter = self.loop.create_future()
+        try:
+            await self._waiter
+        finally:
+            self._waiter = None
+
+    async def _read_chunks(self, max_lines: int | None) -> bytes:
+        pieces, lines, position = [], 0, 0
+        buffer = self._buffer
+        while True:
+            line_end = buffer.find(b"\r\n", position)
+            while line_end < 0:
+                await self._more()
+                line_end = buffer.find(b"\r\n", position)
+            size_line = bytes(buffer[position:line_end])
             try:
                 size = int(size_line.split(b";")[0].strip(), 16)
             except ValueError:
                 raise _BadResponse(f"a bad chunk size line: {size_line[:40]!r}") from None
             if size == 0:
-                while (await self._reader.readline()) not in (b"\r\n", b"\n", b""):
-                    pass  # trailers
-                self._done = True
-                return b""
-            data = await self._reader.readexactly(size + 2)
-            return data[:-2]
-        if self._left is not None:
-            if self._left == 0:
-                self._done = True
-                return b""
-            data = await self._reader.read(min(self._left, _CHUNK))
-            if not data:
-                raise _BadResponse("the engine closed the connection inside an answer")
-            self._left -= len(data)
-            return data
-        data = await self._reader.read(_CHUNK)  # to the connection's end
-        if not data:
-            self._done = True
-        return data
+                # Trailers (usually none), then the empty line that ends the answer.
+                end = buffer.find(b"\r\n\r\n", line_end)
+                while end < 0:
+                    await self._more()
+                    end = buffer.find(b"\r\n\r\n", line_end)
+                del buffer[:end + 4]
+                return b"".join(pieces)
+            start = line_end + 2
+            while len(buffer) < start + size + 2:
+                await self._more()
+            piece = bytes(buffer[start:start + size])
+            lines += piece.count(b"\n")
+            if max_lines is not None and lines > max_lines:
+                raise _TooManyLines()
+            pieces.append(piece)
+            position = start + size + 2
+            if position > _CHUNK:  # what was read is not kept twice
+                del buffer[:position]
+                position = 0
 
     def release(self) -> None:
         """Back to the pool if the answer was read whole and the engine keeps the connection."""
-        if self._done and self._keep:
-            self._pool.give_back(self._loop, self._reader, self._writer)
+        if self._done and self._keep and self.usable():
+            self.pool.give_back(self)
         else:
             self.discard()
 
     def discard(self) -> None:
         """Close the connection (an answer abandoned half-read is never reused)."""
-        _close_on_its_loop(self._loop, self._writer)
+        if self.transport is not None:
+            _close_on_its_loop(self.loop, self.transport)
 
 
 class _BadResponse(Exception):
     """The engine's answer is not HTTP/1.x as this client reads it."""
 
 
-async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]:
-    """The status and headers (lower-case names) of an HTTP/1.x answer, read in one go
-    (up to the reader's limit, 64 KiB).
-
-    Raises
-    ------
-    asyncio.IncompleteReadError
-        The connection ended before the first byte (an idle connection the engine closed).
-    _BadResponse
-        Anything else that is not an HTTP/1.x answer's head.
-    """
-    try:
-        head = await reader.readuntil(b"\r\n\r\n")
-    except asyncio.IncompleteReadError as error:
-        if error.partial:
-            raise _BadResponse("the engine closed the connection inside the headers") from None
-        raise
-    except asyncio.LimitOverrunError:
-        raise _BadResponse("the answer's headers are over 64 KiB") from None
-    status_line, *lines = head[:-4].split(b"\r\n")
+def _parse_head(head: bytes) -> tuple[int, dict[str, str]]:
+    """The status and headers (lower-case names) of an HTTP/1.x answer's head (without
+    its ending empty line)."""
+    status_line, *lines = head.split(b"\r\n")
     parts = status_line.split(None, 2)
     if len(parts) < 2 or not parts[0].startswith(b"HTTP/1.") or not parts[1].isdigit():
         raise _BadResponse(f"not an HTTP/1.x status line: {status_line[:60]!r}")
@@ -750,13 +852,10 @@ async def _read_head(reader: asyncio.StreamReader) -> tuple[int, dict[str, str]]
     for line in lines:
         name, _, value = line.decode("latin-1").partition(":")
         headers[name.strip().lower()] = value.strip()
-    status = int(parts[1])
-    if status == 100:  # Continue: the real answer follows
-        return await _read_head(reader)
-    return status, headers
+    return int(parts[1]), headers
 
 
-def _close_on_its_loop(loop: asyncio.AbstractEventLoop, writer: asyncio.StreamWriter) -> None:
+def _close_on_its_loop(loop: asyncio.AbstractEventLoop, transport: asyncio.BaseTransport) -> None:
     """Close a loop connection from any thread: a transport is closed on its own loop
     (through the loop's thread-safe call from another thread: ``close`` at the server's
     shutdown runs in an executor thread). One whose loop has closed is left to be
@@ -766,10 +865,10 @@ def _close_on_its_loop(loop: asyncio.AbstractEventLoop, writer: asyncio.StreamWr
     except RuntimeError:
         running = None
     if running is loop:
-        writer.close()
+        transport.close()
         return
     try:
-        loop.call_soon_threadsafe(writer.close)
+        loop.call_soon_threadsafe(transport.close)
     except RuntimeError:  # that loop is closed
         pass
 
