@@ -5,7 +5,7 @@ Run by hand: python benchmarks/blobs.py [--runs 5]
 Prints, each the median of several runs, with the ratio S3 / folder measured in the same run:
 - put throughput (MB/s) of 32 new blobs of 256 KiB, one at a time and as put_many;
 - get throughput (MB/s) of the same blobs, read back and hash-checked;
-- the download of a map file over HTTP through the service (granian, one process, as
+- the download of a map file over HTTP through the service (uvicorn, one process, as
   README says to run production): fr_campus.bt (2.1 MB, streamed in chunks) and a
   localization map's PGM, median latency of 30 downloads each.
 """

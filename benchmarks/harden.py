@@ -5,7 +5,7 @@ Run from the repository root (by hand, not by CI)::
     python benchmarks/harden.py [--runs 3] [--requests 100] [--clients 12]
 
 Seeds the demo environment and robot and generates their maps, then serves the data
-with the production server (granian serving server.asgi, one process, how README runs production, default settings). For
+with the production server (uvicorn serving server.asgi, one process, how README runs production, default settings). For
 each load below, ``--runs`` times: ``--requests`` GETs of ``/healthz`` and of the
 localization map's PGM, one after the other from one client, and the median latency of
 each. Printed per run, then the median of the runs and its ratio to the same request

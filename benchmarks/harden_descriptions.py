@@ -1,6 +1,6 @@
 """Figures of issue 11's description side. Run by hand: python benchmarks/harden_descriptions.py
 
-Against the production server (granian serving server.asgi, one process, as README says) on loopback:
+Against the production server (uvicorn serving server.asgi, one process, as README says) on loopback:
 
 - /healthz and a map download: median latency with no other load (the peer), while 4
   clients loop hostile uploads refused at the limits (the 500-link chain URDF, 100,000
@@ -8,7 +8,7 @@ Against the production server (granian serving server.asgi, one process, as READ
   loop the 500-link chain into the reasoner (each stopped in its child at the time or
   memory limit); each printed with its ratio to the peer;
 - the 500-link chain URDF: time until it is refused (median of 5), and the peak resident
-  memory of the server process (granian's worker: the children are not in it) over the
+  memory of the server process (uvicorn's one process: the children are not in it) over the
   whole run, the hostile cases included;
 - registering KnowRob's PR2.owl over HTTP (POST /api/robots, median of 5), against the
   same reading and reasoning done in the calling process, and (``--peer-tree DIR``) against
@@ -35,7 +35,7 @@ sys.path.insert(0, str(REPOSITORY))
 
 from kb.robot.description import read_robot_description, robot_info  # noqa: E402
 from kb.robot.reasoning import closure  # noqa: E402
-from tests.live_server import (LiveServer, descendants, free_port, rss_mib, running_server,  # noqa: E402
+from tests.live_server import (LiveServer, free_port, rss_mib, running_server,  # noqa: E402
                                seed_demo_data, wait_until_up)
 from tests.robot_fixtures import chain_urdf, nested_rdfxml  # noqa: E402
 from tests.service_client import multipart  # noqa: E402
@@ -76,7 +76,7 @@ def latencies(server, download: str) -> dict[str, float]:
 
 
 class Peak:
-    """The peak resident memory of the server process (granian's worker) while the block runs."""
+    """The peak resident memory of the server process (uvicorn's one process) while the block runs."""
 
     def __init__(self, server) -> None:
         self.app = app_process(server)
@@ -128,14 +128,8 @@ class Hostile:
 
 
 def app_process(server) -> int:
-    """granian's worker: the one child of its main process that is not a forkserver child."""
-    children = [pid for pid in descendants(server.pid) if parent(pid) == server.pid]
-    return children[0]
-
-
-def parent(pid: int) -> int:
-    with open(f"/proc/{pid}/stat") as stat:
-        return int(stat.read().rsplit(")", 1)[1].split()[1])
+    """The process that holds the knowledge base: uvicorn's one process."""
+    return server.pid
 
 
 def pr2_in_process() -> float:
@@ -209,7 +203,7 @@ def main() -> None:
     print(f"  outcomes of the hostile uploads: refused {refusals}; reasoned {reasoned}")
     print(f"500-link chain URDF: refused ({code}) in {statistics.median(refused) * 1000:.1f} ms (median of {RUNS}); "
           f"with the chain caps lifted, stopped in its child ({stopped_code}) after {stopped:.2f} s")
-    print(f"server process (granian worker) resident memory: {idle_rss:.0f} MiB idle; peak {max(hostile_peaks):.0f} "
+    print(f"server process resident memory: {idle_rss:.0f} MiB idle; peak {max(hostile_peaks):.0f} "
           f"MiB while the hostile uploads ran (goal < 300 MB); {after_rss:.0f} MiB after 5 PR2s were stored too; "
           f"peak {max(peaks):.0f} MiB over the whole run")
     in_process = pr2_in_process()
@@ -237,7 +231,7 @@ def register_pr2s(server, token: str) -> tuple[list[float], dict]:
 
 
 def pr2_over_http(tree: str) -> float:
-    """PR2.owl registration over HTTP by granian serving another tree's code (main's, say;
+    """PR2.owl registration over HTTP by uvicorn serving another tree's code (main's, say;
     as WSGI, ``server:create_app``, which every tree has)."""
     root = str(Path(tree).resolve())
     with tempfile.TemporaryDirectory() as folder:
@@ -248,8 +242,8 @@ def pr2_over_http(tree: str) -> float:
         environment = {**os.environ, "PYTHONPATH": root, "PYTHONDONTWRITEBYTECODE": "1",
                        "NUMBA_CACHE_DIR": str(Path(folder) / "numba"), "ROBOEARTH_DATA": str(Path(folder) / "data")}
         with (Path(folder) / "peer.log").open("wb") as log:
-            process = subprocess.Popen([sys.executable, "-m", "granian", "--interface", "wsgi", "--factory",
-                                        "--blocking-threads", "8", "--host", "127.0.0.1", "--port", str(port),
+            process = subprocess.Popen([sys.executable, "-m", "uvicorn", "--interface", "wsgi", "--factory",
+                                        "--host", "127.0.0.1", "--port", str(port),
                                         "server:create_app"], cwd=root, env=environment, stdout=log,
                                        stderr=subprocess.STDOUT)
             try:

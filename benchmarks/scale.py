@@ -6,7 +6,7 @@ Run from the repository root (by hand, not by CI)::
     python benchmarks/scale.py [--runs 3] [--seconds 10] [--clients 8] [--data DIR]
 
 1. The 10,000 maps of ``benchmarks/sparql.py`` are copied (``oxigraph backup``) to a store
-   that ``oxigraph serve`` serves; the service (granian, one process) runs on
+   that ``oxigraph serve`` serves; the service (uvicorn, one process) runs on
    it with ``ROBOEARTH_STORE``. The same client (``--clients`` keep-alive threads, the
    short SELECT of ``benchmarks/sparql.py``) loads the service's /sparql and the engine's
    /query, alternately, ``--runs`` times: requests/s and median latency, and the ratio.
@@ -21,7 +21,7 @@ Run from the repository root (by hand, not by CI)::
    loaded store is kept in ``--data`` for the next run). Each run serves a hard-linked
    backup of it, with the demo environment and robot imported beside them (with their
    files). Then, through the service's own code on that server: the suitable-map lookup
-   (median of 200), the first request of a fresh service process (granian, one process;
+   (median of 200), the first request of a fresh service process (uvicorn, one process;
    a new shape), the first request for each of 5 further new robot shapes and a cached map
    request over HTTP (median of 200): the server's own time (its ``Server-Timing``) and
    the client's on loopback (an upper bound of it, with the connection and the server's

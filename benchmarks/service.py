@@ -4,7 +4,7 @@ Prints, each the median of 5 runs:
 - the first request for the PR2 on geb079.bt (both maps generated), in server time;
 - the suitable-map lookup with 10 and with 10,000 stored maps (it must stay flat);
 - cached map requests over HTTP on loopback, 8 concurrent clients for 20 s (wrk
-  against the production server (granian serving server.asgi, one process), as README says to run
+  against the production server (uvicorn serving server.asgi, one process), as README says to run
   production): requests/s and median latency.
 """
 
@@ -33,6 +33,7 @@ from kb.literals import double, integer  # noqa: E402
 from kb.service.robots import register_robot  # noqa: E402
 from kb.service.requests import MapRequest, map_service  # noqa: E402
 from kb.settings import Settings  # noqa: E402
+from tests.live_server import PRODUCTION_OPTIONS  # noqa: E402
 from kb.vocab import RE  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOEARTH_SHARED_DATA", REPOSITORY.parent / "shared" / "data"))
@@ -102,7 +103,7 @@ def cached_http(seconds: int) -> tuple[float, float]:
         knowledge_base.close()
         port = 5871
         server = subprocess.Popen(
-            [sys.executable, "-m", "granian", "--interface", "asgi", "--factory", "--host", "127.0.0.1",
+            [sys.executable, "-m", "uvicorn", *PRODUCTION_OPTIONS, "--host", "127.0.0.1",
              "--port", str(port), "--log-level", "warning", "server.asgi:create_asgi_app"],
             cwd=REPOSITORY, env={**os.environ, "ROBOEARTH_DATA": folder})
         try:

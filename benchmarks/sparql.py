@@ -8,7 +8,7 @@ Run from the repository root (by hand, not by CI)::
    does) and copies the store for the peer with ``oxigraph backup``.
 2. Throughput: ``--clients`` threads on 127.0.0.1, each with one keep-alive connection,
    send a short SELECT (one map's graph, a different map each time) for ``--seconds``
-   to our endpoint (granian serving server.asgi, one process: how README runs
+   to our endpoint (uvicorn serving server.asgi, one process: how README runs
    production, with the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
    ``--runs`` times. Prints answers/s and median latency of each, and the ratio of the
    medians.
@@ -44,7 +44,6 @@ from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.settings import Settings  # noqa: E402
 from kb.vocab import RE, ROBOEARTH, SRDL2_COMP  # noqa: E402
 from tests.live_server import (  # noqa: E402
-    descendants,
     free_port,
     query_workers,
     rss_mib,
@@ -256,7 +255,7 @@ def runaway(data: Path) -> None:
         for _ in range(8):
             get(short)
         time.sleep(1.5)  # every worker has finished starting
-        (app,) = _children(ours.pid)  # granian's worker, which holds the knowledge base
+        app = ours.pid  # uvicorn's one process holds the knowledge base
         memory_before = rss_mib(app), sum(rss_mib(pid) for pid in query_workers(app))
         outcome = {}
         thread = threading.Thread(target=lambda: outcome.update(
@@ -278,12 +277,6 @@ def runaway(data: Path) -> None:
               f"max {1000 * max(values):.1f} ms ({len(values)} requests)")
     print(f"  memory: server process {memory_before[0]:.0f} -> {memory_after[0]:.0f} MiB, "
           f"query workers {memory_before[1]:.0f} -> {memory_after[1]:.0f} MiB")
-
-
-def _children(pid: int) -> list[int]:
-    return [child for child in descendants(pid)
-            if Path(f"/proc/{child}/stat").exists()
-            and int(Path(f"/proc/{child}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid]
 
 
 def main() -> None:

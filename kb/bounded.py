@@ -164,7 +164,7 @@ def _kill(process) -> None:
 @lru_cache(maxsize=1)
 def _context():
     context = multiprocessing.get_context("forkserver")
-    # Not '__main__' (the default): the server's main module (granian's, pytest's) is no
+    # Not '__main__' (the default): the server's main module (uvicorn's, pytest's) is no
     # business of a child's, and running it again could start a second server.
     context.set_forkserver_preload(list(PRELOAD))
     return context

@@ -1,6 +1,6 @@
 """Locks that hold across the service's processes: a thread lock plus ``flock`` on a file.
 
-Several service processes (granian ``--workers N``) share one remote store and one data folder.
+Several service processes (uvicorn ``--workers N``) share one remote store and one data folder.
 A check-then-write (does this uid exist? then store it) and the making of one map must run
 in one process at a time, or two processes make the same map twice. ``flock`` on a file
 in the shared data folder excludes other processes; the kernel releases it when its

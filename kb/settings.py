@@ -143,6 +143,13 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("web_threads", 32,
             "Threads that serve the pages and the API (everything but /sparql queries) under "
             "the production server, server.asgi.", _positive_int),
+    Setting("http_head_limit", 64 * 1024,
+            "Largest request head (request line and headers) the production server reads, in "
+            "bytes; past it the connection is answered 431 and closed.", _positive_int),
+    Setting("http_head_timeout", 20.0,
+            "Seconds the production server waits for a request's whole head (request line and "
+            "headers) once a connection opens or a request begins; then 408 and closed.",
+            _positive_float),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("description_max_xml_depth", 64,

@@ -109,7 +109,7 @@ def create_app(config: Mapping[str, Any] | None = None) -> Flask:
     knowledge_base = ready if ready is not None else KnowledgeBase(Settings.load(setting_values))
     if ready is None:
         # A knowledge base made here is this process's to close: flush the store and end
-        # the query workers when the server exits (granian's worker, `roboearth serve`).
+        # the query workers when the server exits (uvicorn's, `roboearth serve`).
         atexit.register(knowledge_base.close)
         # Uploaded descriptions are read in children of a forkserver: start it now, so that
         # the first upload does not wait for its imports.

@@ -1,4 +1,4 @@
-"""The production server's application: ASGI, for granian (README, "Running in production").
+"""The production server's application: ASGI, for uvicorn (README, "Production").
 
 ``create_asgi_app()`` wraps the Flask application of :func:`server.app.create_app`:
 
@@ -8,7 +8,10 @@
   (:meth:`kb.knowledge.KnowledgeBase.public_answer_async`), and errors are the same JSON.
   One thread then carries every query in flight: measured on two cores, the threads of a
   WSGI server that each block on a query worker spent more CPU handing the interpreter
-  lock to each other than the queries took (``benchmarks/sparql.py``).
+  lock to each other than the queries took (``benchmarks/sparql.py``). uvicorn parses
+  HTTP on that same loop (httptools), so a request is never handed between threads: under
+  granian (HTTP in Rust threads, the application on the Python loop) the same code
+  answered 10 to 20% fewer queries per second.
 - Everything else (pages, the API, a browser opening a query URL, a body without a
   length or over the upload limit) goes to Flask, in ``web_threads`` threads (a2wsgi).
 
@@ -17,7 +20,10 @@ workers ended.
 
 Run it with::
 
-    granian --interface asgi --factory server.asgi:create_asgi_app
+    uvicorn --factory --loop uvloop --http server.http1:BoundedHttpToolsProtocol \
+        --no-access-log server.asgi:create_asgi_app
+
+(:mod:`server.http1` bounds the size and the time of every request's head.)
 """
 
 from __future__ import annotations
@@ -62,12 +68,7 @@ def create_asgi_app(config: Mapping[str, Any] | None = None):
               and await _answer_query(scope, receive, send, knowledge_base, body_limit)):
             pass
         else:
-            async def receive_coroutine():
-                # a2wsgi hands receive() to run_coroutine_threadsafe, which takes only a
-                # coroutine; granian's receive() returns another kind of awaitable.
-                return await receive()
-
-            await pages(scope, receive_coroutine, send)
+            await pages(scope, receive, send)
 
     return application
 

@@ -1,6 +1,6 @@
 """A real server on loopback, as a subprocess, and the /proc figures the tests read from it.
 
-``roboearth serve`` (werkzeug, threads) or granian serving ``server.asgi`` (one process by
+``roboearth serve`` (werkzeug, threads) or uvicorn serving ``server.asgi`` (one process by
 default), the way README says production runs. The server closes its knowledge base when it is stopped, so
 its query workers end with it; :func:`running_server` checks that they did.
 """
@@ -21,6 +21,9 @@ from pathlib import Path
 from tests.conftest import REPOSITORY
 
 LAUNCHER = "import sys; from server.cli import main; sys.exit(main())"
+#: uvicorn's options for server.asgi, as README's "Production" gives them.
+PRODUCTION_OPTIONS = ("--factory", "--loop", "uvloop", "--http", "server.http1:BoundedHttpToolsProtocol",
+                      "--no-access-log", "--timeout-graceful-shutdown", "5")
 
 
 @dataclass
@@ -30,6 +33,8 @@ class LiveServer:
 
     @property
     def pid(self) -> int:
+        """The server's process: with one production process (uvicorn) or ``roboearth
+        serve``, the one that holds the knowledge base and starts the query workers."""
         return self.process.pid
 
 
@@ -44,16 +49,16 @@ def running_server(data_dir: Path, log_path: Path, *, environment: Mapping[str, 
                    production: bool = False, workers: int = 1) -> Iterator[LiveServer]:
     """Serve ``data_dir`` on 127.0.0.1 until the block ends; then stop it and its workers.
 
-    ``production``: granian with ``workers`` processes, as README's "Running in
-    production" starts it; else ``roboearth serve``.
+    ``production``: uvicorn with ``workers`` processes, as README's "Production" starts
+    it (with one, the server's own process holds the knowledge base; with more, each of
+    its children does); else ``roboearth serve``.
     """
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "ROBOEARTH_DATA": str(data_dir),
            **(environment or {})}
     if production:
-        command = [sys.executable, "-m", "granian", "--interface", "asgi", "--factory",
-                   "--workers", str(workers), "--host", "127.0.0.1", "--port", str(port),
-                   "--workers-kill-timeout", "5", "server.asgi:create_asgi_app"]
+        command = [sys.executable, "-m", "uvicorn", *PRODUCTION_OPTIONS, "--workers", str(workers),
+                   "--host", "127.0.0.1", "--port", str(port), "server.asgi:create_asgi_app"]
     else:
         command = [sys.executable, "-c", LAUNCHER, "serve", "--data", str(data_dir), "--port", str(port)]
     with log_path.open("wb") as log:

@@ -1,7 +1,7 @@
 """Issue 11's attacks with descriptions, over a real server on loopback: each is refused at
 its limit, the reasoning runs in a child the server kills, and the service stays responsive.
 
-One production server (granian serving ``server.asgi``, one process, as README says production runs) with the default
+One production server (uvicorn serving ``server.asgi``, one process, as README says production runs) with the default
 limits; one ``roboearth serve`` with the chain caps lifted, so that the 500-link chain
 reaches the reasoner and only the child process's time and memory limits stop it.
 """

@@ -26,7 +26,7 @@ from kb.store.sparql_http import SparqlHttpStore
 from kb.tokens import TokenRegistry
 from tests import engines
 from tests.conftest import REPOSITORY, required, shared_file
-from tests.live_server import descendants, free_port, running_server
+from tests.live_server import free_port, running_server
 from tests.robots_for_tests import mobile_robot_urdf
 from tests.service_client import multipart
 
@@ -167,7 +167,7 @@ def test_two_processes_share_the_store_the_tokens_and_fresh_answers(remote, prox
         status, body = upload(two.url + "/api/robots", {"uid": "mid"},
                               {"description": ("mid.urdf", mobile_robot_urdf("mid", 0.6, 1.5))}, token)
         assert status == 201, body
-        worker = descendants(one.pid)[0]
+        worker = one.pid  # uvicorn's one process: the knowledge base is in it
         with ThreadPoolExecutor(1) as pool:
             pending = pool.submit(map_request, one.url, "mid")
             time.sleep(0.05)

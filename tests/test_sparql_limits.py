@@ -1,6 +1,6 @@
 """Runaway queries are really stopped, and the server stays responsive while they run.
 
-Against granian serving server.asgi with one process (how README says production runs), over
+Against uvicorn serving server.asgi with one process (how README says production runs), over
 200,000 stored triples, with a 2 s time limit: the issue's example aggregate (about 40 s
 uncut here) is answered with an error within the limit + 1 s; meanwhile a short query
 (from another client), a map download and /healthz answer within 100 ms; afterwards the
@@ -32,7 +32,7 @@ from kb.service.requests import MapRequest, map_service
 from kb.settings import Settings
 from kb.sparql.results import negotiate
 from kb.sparql.workers import QueryJob, QueryWorkerPool
-from tests.live_server import alive, descendants, query_workers, rss_mib, running_server
+from tests.live_server import alive, query_workers, rss_mib, running_server
 
 TIME_LIMIT = 2.0
 RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
@@ -98,15 +98,6 @@ def _query_url(server, text: str) -> str:
     return f"{server.url}/sparql?query={urllib.parse.quote(text)}"
 
 
-def _app_process(server) -> int:
-    """granian's worker: the process that holds the knowledge base."""
-    (app,) = [pid for pid in descendants(server.pid) if _parent(pid) == server.pid]
-    return app
-
-
-def _parent(pid: int) -> int:
-    with open(f"/proc/{pid}/stat") as stat:
-        return int(stat.read().rsplit(")", 1)[1].split()[1])
 
 
 def _query_workers(server) -> list[int]:
@@ -127,7 +118,7 @@ def _warm(server) -> None:
 
 def test_a_runaway_aggregate_is_stopped_and_the_server_stays_responsive(server):
     _warm(server)
-    app = _app_process(server)
+    app = server.pid  # uvicorn's one process holds the knowledge base
     workers_before = _query_workers(server)
     app_memory_before = rss_mib(app)
     workers_memory_before = sum(rss_mib(pid) for pid in workers_before)

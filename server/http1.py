@@ -1,0 +1,85 @@
+"""HTTP/1.1 for the production server: uvicorn's httptools protocol, with the bounds it lacks.
+
+uvicorn (``--http server.http1:BoundedHttpToolsProtocol``) reads a request's head into
+memory for as long as it keeps coming and waits for it for as long as the client likes: a
+client sending endless header lines grew the server by 200 MiB in a few seconds, and one
+sending a byte every few seconds holds its connection forever. Here a request's head
+(request line and headers) is at most ``http_head_limit`` bytes (431, then the connection
+is closed) and must arrive within ``http_head_timeout`` seconds of the connection opening
+or the request's first byte (408, then closed). Bytes are counted as they are handed to
+the parser while the head is incomplete: at most one read (256 KiB) more than the limit is
+ever held.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+from kb.settings import Settings
+
+
+@functools.cache
+def _bounds() -> tuple[int, float]:
+    settings = Settings.load()
+    return settings.http_head_limit, settings.http_head_timeout
+
+
+class BoundedHttpToolsProtocol(HttpToolsProtocol):
+    """:class:`HttpToolsProtocol` whose requests' heads are bounded in size and time."""
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._head_limit, self._head_timeout = _bounds()
+        self._in_head = True  # until the parser has read the whole head
+        self._head_bytes = 0
+        self._head_timer: asyncio.TimerHandle | None = None
+        self._start_head_clock()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._stop_head_clock()
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self._in_head and not self.transport.is_closing():
+            self._head_bytes += len(data)
+            if self._head_bytes > self._head_limit:
+                self._refuse(431, b"Request Header Fields Too Large",
+                             f"the request's head is over {self._head_limit} bytes")
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        self._in_head = True
+        self._head_bytes = 0
+        self._start_head_clock()
+
+    def on_headers_complete(self) -> None:
+        self._in_head = False
+        self._stop_head_clock()
+        super().on_headers_complete()
+
+    def _start_head_clock(self) -> None:
+        self._stop_head_clock()
+        self._head_timer = self.loop.call_later(self._head_timeout, self._head_too_slow)
+
+    def _stop_head_clock(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _head_too_slow(self) -> None:
+        self._head_timer = None
+        if self._in_head and not self.transport.is_closing():
+            self._refuse(408, b"Request Timeout",
+                         f"the request's head did not arrive within {self._head_timeout:g} s")
+
+    def _refuse(self, status: int, reason: bytes, message: str) -> None:
+        self._stop_head_clock()
+        body = message.encode("ascii")
+        self.transport.write(b"HTTP/1.1 %d %s\r\ncontent-type: text/plain; charset=utf-8\r\n"
+                             b"content-length: %d\r\nconnection: close\r\n\r\n%s"
+                             % (status, reason, len(body), body))
+        self.transport.close()
