@@ -48,7 +48,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.sparql import OXIGRAPH, compare, prepare  # noqa: E402
+from benchmarks.sparql import OXIGRAPH, ratios_text, compare, prepare  # noqa: E402
 from kb.knowledge import KnowledgeBase  # noqa: E402
 from kb.service.demo import DEMO_ENVIRONMENT, DEMO_ROBOT, seed_demo  # noqa: E402
 from kb.settings import Settings  # noqa: E402
@@ -88,8 +88,8 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
     finally:
         process.terminate()
         process.wait(10)
-    print(f"ratio: {figures['service'][0] / figures['engine'][0]:.2f} of the engine's throughput, remote store, "
-          f"{workers} service process(es) (goal >= 0.6)")
+    print(f"ratio: {figures['service'][0] / figures['engine'][0]:.2f} of the engine's throughput, medians; "
+          f"run by run: median {ratios_text(figures)}; remote store, {workers} service process(es) (goal >= 0.6)")
 
 
 def map_load(host_port: str, clients: int, seconds: float) -> tuple[float, float, float]:

@@ -210,14 +210,18 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
         finally:
             peer.terminate()
             peer.wait(timeout=10)
-    print(f"ratio:    {figures['ours'][0] / figures['oxigraph'][0]:.2f} of oxigraph's throughput (goal >= 0.6, issue 12)")
+    print(f"ratio:    {figures['ours'][0] / figures['oxigraph'][0]:.2f} of oxigraph's throughput, medians "
+          f"(goal >= 0.6, issue 12); run by run: median {ratios_text(figures)}")
 
 
 def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
             seconds: float) -> dict[str, tuple[float, float]]:
     """Load each of ``targets`` (name -> (host:port, path)) once to warm it (the service
     starts its query workers), then ``runs`` times each in turn, printing every run; return
-    name -> (median answers/s, median of the runs' median latencies in ms)."""
+    name -> (median answers/s, median of the runs' median latencies in ms), and under
+    ``"ratios"`` the median of each run's own ratio, first target to second (each against
+    the run right next to it: on a machine whose speed drifts, steadier than the ratio of
+    the medians), with its lowest and highest."""
     for host, path in targets.values():
         load(host, path, clients, 1.0)
     figures: dict[str, list[tuple[float, float]]] = {name: [] for name in targets}
@@ -231,7 +235,15 @@ def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
                       statistics.median(ms for _, ms in values)) for name, values in figures.items()}
     for name, (rate, ms) in medians.items():
         print(f"{name + ':':9s} {rate:.0f} answers/s, median latency {ms:.2f} ms (median of {runs} runs)")
+    first, second = list(figures.values())[:2]
+    ratios = [ours / peer for (ours, _), (peer, _) in zip(first, second)]
+    medians["ratios"] = (statistics.median(ratios), min(ratios), max(ratios))
     return medians
+
+
+def ratios_text(figures: dict) -> str:
+    median, lowest, highest = figures["ratios"]
+    return f"{median:.2f} (from {lowest:.2f} to {highest:.2f})"
 
 
 def runaway(data: Path) -> None:
