@@ -84,7 +84,7 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
         with running_server(data / "remote-data", data / "server-remote.log", environment=env,
                             production=True, workers=workers) as ours:
             figures = compare({"service": (ours.url.removeprefix("http://"), "/sparql"),
-                               "engine": (host, "/query")}, runs, clients, seconds)
+                               "engine": (host, "/query")}, runs, clients, seconds, settle=ours.pid)
     finally:
         process.terminate()
         process.wait(10)

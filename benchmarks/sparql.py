@@ -10,7 +10,7 @@ Run from the repository root (by hand, not by CI)::
    send a short SELECT (one map's graph, a different map each time) for ``--seconds``
    to our endpoint (uvicorn serving server.asgi, one process: how README runs
    production, with the default limits) and to ``oxigraph serve-read-only`` on the copy; alternately,
-   ``--runs`` times. Prints answers/s and median latency of each, and the ratio of the
+   ``--runs`` times, once the service's start-up work is over (its processes idle). Prints answers/s and median latency of each, and the ratio of the
    medians.
    Each client thread sends from its own loopback address (one client each); an answer
    other than 200 with rows (a 503 when every worker is busy and the queue is full) is
@@ -48,6 +48,7 @@ from tests.live_server import (  # noqa: E402
     query_workers,
     rss_mib,
     running_server,
+    wait_until_settled,
     wait_until_up,
 )
 
@@ -206,7 +207,7 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
             with running_server(data, data / "server.log", production=True) as ours:
                 figures = compare({"ours": (ours.url.removeprefix("http://"), "/sparql"),
                                    "oxigraph": (f"127.0.0.1:{oxigraph_port}", "/query")},
-                                  runs, clients, seconds)
+                                  runs, clients, seconds, settle=ours.pid)
         finally:
             peer.terminate()
             peer.wait(timeout=10)
@@ -215,15 +216,19 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
 
 
 def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
-            seconds: float) -> dict[str, tuple[float, float]]:
+            seconds: float, settle: int | None = None) -> dict[str, tuple[float, float]]:
     """Load each of ``targets`` (name -> (host:port, path)) once to warm it (the service
-    starts its query workers), then ``runs`` times each in turn, printing every run; return
+    starts its query workers), wait until the process ``settle`` and its children are idle
+    (the service's own start-up work done: kernels loaded, workers imported), then ``runs``
+    times each in turn, printing every run; return
     name -> (median answers/s, median of the runs' median latencies in ms), and under
     ``"ratios"`` the median of each run's own ratio, first target to second (each against
     the run right next to it: on a machine whose speed drifts, steadier than the ratio of
     the medians), with its lowest and highest."""
     for host, path in targets.values():
         load(host, path, clients, 1.0)
+    if settle is not None:
+        wait_until_settled(settle)
     figures: dict[str, list[tuple[float, float]]] = {name: [] for name in targets}
     for run in range(runs):
         for name, (host, path) in targets.items():

@@ -161,6 +161,30 @@ def assert_bounded_work_dies_with_the_server(server: LiveServer, send_work) -> N
     work.join()
 
 
+def wait_until_settled(pid: int, *, busy: float = 0.1, timeout: float = 60.0) -> None:
+    """Wait until ``pid`` and its descendants (query workers, the forkserver) use less than
+    ``busy`` of one core over half a second: what a server does once when it starts (numba's
+    kernels loaded, workers importing) is over, and what is measured next is its steady state."""
+    def cpu_seconds() -> float:
+        total = 0
+        for process in (pid, *descendants(pid)):
+            try:
+                fields = Path(f"/proc/{process}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            total += int(fields[11]) + int(fields[12])
+        return total / os.sysconf("SC_CLK_TCK")
+
+    deadline = time.monotonic() + timeout
+    last = cpu_seconds()
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        now = cpu_seconds()
+        if now - last < busy * 0.5:
+            return
+        last = now
+
+
 def alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
