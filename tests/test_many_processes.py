@@ -8,11 +8,13 @@ it makes maps loses nothing, leaves nothing half-made, and the other keeps answe
 from __future__ import annotations
 
 import hashlib
+import http.client
 import json
 import os
 import shutil
 import signal
 import subprocess
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -251,3 +253,59 @@ def test_an_event_stream_on_one_process_hears_a_write_through_the_other(remote, 
         _, event = heard[0]  # (0.19 s after the answer here; benchmarks/updates.py measures it)
         assert event["environment"] == "ward"
         assert body["octomap"]["id"] in json.dumps(event)
+
+
+def _query_from(front: str, source: str, text: str) -> tuple[int, dict]:
+    """A public query through ``front`` from the loopback address ``source`` (one client)."""
+    host, port = front.removeprefix("http://").rsplit(":", 1)
+    connection = http.client.HTTPConnection(host, int(port), timeout=60, source_address=(source, 0))
+    try:
+        connection.request("GET", "/sparql?" + urllib.parse.urlencode({"query": text}),
+                           headers={"Accept": "application/sparql-results+json"})
+        response = connection.getresponse()
+        return response.status, json.loads(response.read())
+    finally:
+        connection.close()
+
+
+def test_behind_the_proxy_each_client_keeps_its_own_share_of_the_queries(proxy, tmp_path):
+    # haproxy says who the client is (X-Forwarded-For), and uvicorn believes it from the
+    # proxy's address only: else every client behind the proxy is one client, held to one
+    # client's share of the places and of the queue. One worker, a queue of three: a
+    # client's share is one place and one place in the queue.
+    endless = ("SELECT (COUNT(*) AS ?c) WHERE { "
+               + " ".join(f"VALUES ?{v} {{ {' '.join(str(n) for n in range(100))} }}" for v in "vwxyz") + " }")
+    env = {"ROBOEARTH_QUERY_WORKERS": "1", "ROBOEARTH_QUERY_QUEUE": "3", "ROBOEARTH_QUERY_TIME_LIMIT": "3"}
+    with running_server(tmp_path / "data", tmp_path / "server.log", environment=env, production=True) as server:
+        backend = server.url.removeprefix("http://")
+        front = proxy(backend, backend)
+        assert _query_from(front, "127.0.0.2", "ASK {}")[0] == 200  # the worker is up
+        outcomes: dict[str, tuple[int, dict]] = {}
+
+        def send(name: str, source: str, text: str) -> threading.Thread:
+            thread = threading.Thread(target=lambda: outcomes.update({name: _query_from(front, source, text)}))
+            thread.start()
+            time.sleep(0.4)  # in this order
+            return thread
+
+        sent = [send("a: runaway", "127.0.0.2", endless),  # a's place: the one worker
+                send("a: waits", "127.0.0.2", "ASK {}"),   # a's place in the queue
+                send("b: waits", "127.0.0.3", "ASK {}")]   # b's own place in the queue
+        refused = _query_from(front, "127.0.0.2", "ASK {}")  # a has no more places
+        # Sent straight to the service, a client's own X-Forwarded-For is not believed.
+        host, port = backend.rsplit(":", 1)
+        connection = http.client.HTTPConnection(host, int(port), timeout=60, source_address=("127.0.0.4", 0))
+        connection.request("GET", "/sparql?" + urllib.parse.urlencode({"query": "ASK {}"}),
+                           headers={"Accept": "application/sparql-results+json", "X-Forwarded-For": "127.0.0.2"})
+        spoofed = connection.getresponse()
+        spoofed_status = spoofed.status
+        connection.close()
+        for thread in sent:
+            thread.join(60)
+    assert refused[0] == 503 and refused[1]["error"]["code"] == "query_queue_full", refused
+    assert "this client holds its 1 places in the queue" in refused[1]["error"]["message"]
+    assert outcomes["a: runaway"][0] == 503 and outcomes["a: runaway"][1]["error"]["code"] == "query_timeout"
+    assert outcomes["a: waits"][0] == 200
+    assert outcomes["b: waits"][0] == 200, outcomes["b: waits"]
+    # 127.0.0.4 is its own client (not a, whose share is used up): it took the queue's last place.
+    assert spoofed_status == 200
