@@ -9,9 +9,10 @@
   One thread then carries every query in flight: measured on two cores, the threads of a
   WSGI server that each block on a query worker spent more CPU handing the interpreter
   lock to each other than the queries took (``benchmarks/sparql.py``). uvicorn parses
-  HTTP on that same loop (httptools), so a request is never handed between threads: under
-  granian (HTTP in Rust threads, the application on the Python loop) the same code
-  answered 10 to 20% fewer queries per second.
+  HTTP on that same loop (httptools), so a request is never handed between threads (under
+  granian, HTTP in Rust threads and the application on the Python loop, the same code
+  answered a median of 6% fewer queries per second over seven interleaved runs, within
+  the noise of the machine it was measured on).
 - Everything else (pages, the API, a browser opening a query URL, a body without a
   length or over the upload limit) goes to Flask, in ``web_threads`` threads (a2wsgi).
 
