@@ -567,9 +567,9 @@ class _LoopConnections:
     """Keep-alive connections to one endpoint for coroutines of an event loop: HTTP/1.1
     as much of it as a SPARQL engine's answers need (a status line, headers, a body by
     ``Content-Length``, chunks or the connection's end), parsed from the connection's own
-    buffer as the bytes arrive (:class:`_EngineConnection`, an asyncio protocol: no stream
-    reader between, whose calls per header line and per chunk were a third of the client's
-    cost).
+    buffer as the bytes arrive (:class:`_EngineConnection`, an asyncio protocol with no
+    stream reader between: 6% fewer instructions per public query in the service than
+    over asyncio streams, which read a line per header and per chunk size).
 
     Connections belong to the loop that opened them; one found idle from another loop
     (a test's earlier ``asyncio.run``) is closed instead of used. As :class:`_Connections`,
