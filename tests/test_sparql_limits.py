@@ -98,8 +98,6 @@ def _query_url(server, text: str) -> str:
     return f"{server.url}/sparql?query={urllib.parse.quote(text)}"
 
 
-
-
 def _query_workers(server) -> list[int]:
     return query_workers(server.pid)
 
