@@ -160,8 +160,7 @@ class Admission:
         self._check_open()
         if (self._taken < self.size and self._held[client] < self.places_per_client
                 and self._first_eligible() is None):
-            self._held[client] += 1
-            self._taken += 1
+            self._hold(client)
             return None
         mine = sum(1 for waiter in self._waiting if waiter.client == client)
         if len(self._waiting) >= self.queue_size or mine >= self.waiting_per_client:
@@ -188,11 +187,18 @@ class Admission:
             self._put_back(client)
 
     def _put_back(self, client: str) -> None:
+        self._unhold(client)
+        self._hand_on()
+
+    def _hold(self, client: str) -> None:
+        self._held[client] += 1
+        self._taken += 1
+
+    def _unhold(self, client: str) -> None:
         self._held[client] -= 1
         if not self._held[client]:
             del self._held[client]
         self._taken -= 1
-        self._hand_on()
 
     def _hand_on(self) -> None:
         """Hand the free places to the first waiters under their client's share."""
@@ -202,17 +208,13 @@ class Admission:
             if waiter is None:
                 break
             self._waiting.remove(waiter)
-            self._held[waiter.client] += 1
-            self._taken += 1
-            waiter.granted = True
+            self._hold(waiter.client)
+            waiter.granted = True  # before the wake-up: a coroutine on another thread may run at once
             if waiter.loop is None:
                 threads = True
             elif not self._wake(waiter):  # its loop is closed: its coroutine is gone
                 waiter.granted = False
-                self._held[waiter.client] -= 1
-                if not self._held[waiter.client]:
-                    del self._held[waiter.client]
-                self._taken -= 1
+                self._unhold(waiter.client)
         if threads:
             self._changed.notify_all()
 

@@ -728,7 +728,7 @@ class _EngineConnection(asyncio.Protocol):
         """Wait for more bytes; past the connection's end, :class:`_ClosedBeforeAnswer`
         if no byte of the answer came, else :class:`_BadResponse`."""
         if self._ended:
-            if not self._answered and not self._buffer:
+            if not self._answered:
                 raise _ClosedBeforeAnswer()
             raise _BadResponse("the engine closed the connection inside an answer")
         await self._wait()
