@@ -12,7 +12,7 @@ import urllib.request
 
 import pytest
 
-from tests.live_server import rss_mib, running_server
+from tests.live_server import rss_mib, running_server, wait_until_settled
 
 HEAD_LIMIT = 16 * 1024
 HEAD_TIMEOUT = 1.5
@@ -27,6 +27,9 @@ def server(tmp_path_factory):
                         production=True) as live:
         host, port = live.url.removeprefix("http://").rsplit(":", 1)
         live.address = (host, int(port))
+        # What a new server loads in the background (numba's map kernels, the forkserver:
+        # some 50 MiB) is in before a test takes its memory as the baseline.
+        wait_until_settled(live.pid)
         yield live
 
 

@@ -32,7 +32,8 @@ from kb.service.requests import MapRequest, map_service
 from kb.settings import Settings
 from kb.sparql.results import negotiate
 from kb.sparql.workers import QueryJob, QueryWorkerPool
-from tests.live_server import alive, query_workers, rss_mib, running_server
+from tests.live_server import (alive, query_workers, rss_mib, running_server,
+                               wait_until_settled)
 
 TIME_LIMIT = 2.0
 RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
@@ -103,13 +104,14 @@ def _query_workers(server) -> list[int]:
 
 
 def _warm(server) -> None:
-    """Start the pool and let both workers finish importing (a cold one takes ~0.3 s)."""
+    """Start the pool and let both workers finish importing (a cold one takes ~0.3 s), and
+    the server its background loading (numba's map kernels)."""
     status, body, _ = _get(_query_url(server, "SELECT (COUNT(*) AS ?c) WHERE { ?s ?p ?o }"))
     assert status == 200 and int(json.loads(body)["results"]["bindings"][0]["c"]["value"]) > 200_000
     deadline = time.monotonic() + 10
     while len(_query_workers(server)) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(1.0)
+    wait_until_settled(server.pid)
     for _ in range(4):
         assert _get(_query_url(server, SHORT))[0] == 200
 
