@@ -324,6 +324,33 @@ def test_a_pool_refuses_work_after_close(tmp_path):
     assert raised.value.code == "closed"
 
 
+def test_answers_larger_than_the_pipe_arrive_whole_in_threads_and_on_event_loops(tmp_path):
+    """A pipe holds 64 KiB: a worker's reply past that arrives in pieces, read as they
+    come whether a thread or a loop waits (uvloop, like libuv, leaves the pipe
+    non-blocking once it has watched it; a blocking read then found nothing mid-reply
+    and took the worker for dead)."""
+    import asyncio
+
+    import uvloop
+
+    rows = 20_000  # some 2 MB of JSON
+    query = "SELECT ?i WHERE { VALUES ?i { " + " ".join(map(str, range(rows))) + " } }"
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_workers": 1, "query_row_limit": rows}, environ={}))
+
+    def rows_in(answer) -> int:
+        return len(json.loads(answer.body)["results"]["bindings"])
+
+    try:
+        assert rows_in(knowledge_base.public_answer(query)) == rows
+        for run in (asyncio.run, uvloop.run):
+            assert rows_in(run(knowledge_base.public_answer_async(query))) == rows
+            assert rows_in(knowledge_base.public_answer(query)) == rows  # the same worker, in a thread
+        assert knowledge_base._worker_pool().killed == 0
+    finally:
+        knowledge_base.close()
+
+
 def _hoarding(tmp_path) -> tuple[str, KnowledgeBase]:
     """A query that sorts 10^8 rows (gigabytes before the first row), and a knowledge base
     with one worker whose memory limit is 150 MiB."""

@@ -73,6 +73,8 @@ _START_LIMIT = 60.0
 _MEMORY_CHECK_INTERVAL = 0.1
 _PAGE_SIZE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 _OVER_MEMORY = object()
+#: Bytes read from a worker's pipe at a time.
+_READ_SIZE = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -306,6 +308,12 @@ class _Worker:
         #: reported it: what it holds between queries (imports, store, caches) is not a
         #: query's, so the memory limit counts from here.
         self.baseline_mib = 0.0
+        # Replies are read as they come, never blocking: the pipe holds 64 KiB, a reply
+        # may be far larger, and an event loop watching the descriptor sets it
+        # non-blocking anyway (libuv does).
+        self._replies = process.stdout.fileno()
+        os.set_blocking(self._replies, False)
+        self._frames = _Frames()
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
@@ -344,48 +352,88 @@ class _Worker:
     def receive(self, deadline: float, memory_limit_mib: int = 0):
         """The worker's reply; ``None`` if none began to arrive before ``deadline``;
         ``_OVER_MEMORY`` if the worker's resident memory grew past its
-        :attr:`baseline_mib` by more than ``memory_limit_mib``."""
+        :attr:`baseline_mib` by more than ``memory_limit_mib``. Once a reply has begun,
+        the rest is waited for (the worker writes it in one go)."""
         # poll, not select: a busy server's descriptors may be numbered past FD_SETSIZE.
         poller = select.poll()
-        poller.register(self.process.stdout, select.POLLIN | select.POLLHUP | select.POLLERR)
+        poller.register(self._replies, select.POLLIN | select.POLLHUP | select.POLLERR)
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if self._frames.begun:
+                wait = _MEMORY_CHECK_INTERVAL  # the rest of a reply that has begun
+            elif remaining <= 0:
                 return None
-            wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
+            else:
+                wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
             if poller.poll(max(1, int(wait * 1000))):
-                return self._read_reply()
-            if self._over(memory_limit_mib):
+                reply = self._read_available()
+                if reply is not None:
+                    return reply
+            elif self._over(memory_limit_mib):
                 return _OVER_MEMORY
 
     async def receive_async(self, deadline: float, memory_limit_mib: int = 0):
-        """:meth:`receive` without blocking the event loop: the loop watches the pipe,
-        and reads the reply once it begins to arrive (the worker writes it in one go)."""
+        """:meth:`receive` without blocking the event loop: the loop reads the pipe as
+        the reply arrives."""
         loop = asyncio.get_running_loop()
-        descriptor = self.process.stdout.fileno()
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
-            woken = loop.create_future()
-            loop.add_reader(descriptor, _settle, woken, True)
-            timer = loop.call_later(wait, _settle, woken, False)
-            try:
-                arrived = await woken
-            finally:
-                loop.remove_reader(descriptor)
-                timer.cancel()
-            if arrived:
-                return self._read_reply()
-            if self._over(memory_limit_mib):
-                return _OVER_MEMORY
+        outcome: list = []  # the reply, or the error that ended the worker
+        waiting: list[asyncio.Future] = []
 
-    def _read_reply(self):
-        frame = _read_frame(self.process.stdout)
-        if frame is None:
+        def readable() -> None:
+            if outcome:
+                return
+            try:
+                reply = self._read_available()
+            except RoboEarthError as error:
+                reply = error
+            if reply is not None:
+                outcome.append(reply)
+                _settle(waiting[-1])
+
+        loop.add_reader(self._replies, readable)
+        try:
+            while not outcome:
+                remaining = deadline - time.monotonic()
+                if self._frames.begun:
+                    wait = _MEMORY_CHECK_INTERVAL  # the rest of a reply that has begun
+                elif remaining <= 0:
+                    return None
+                else:
+                    wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
+                woken = loop.create_future()
+                waiting.append(woken)
+                timer = loop.call_later(wait, _settle, woken)
+                try:
+                    await woken
+                finally:
+                    timer.cancel()
+                    waiting.pop()
+                if not outcome and self._over(memory_limit_mib):
+                    return _OVER_MEMORY
+        finally:
+            loop.remove_reader(self._replies)
+        if isinstance(outcome[0], RoboEarthError):
+            raise outcome[0]
+        return outcome[0]
+
+    def _read_available(self):
+        """Read what the pipe holds; the reply once its frame is whole, else ``None``.
+
+        Raises
+        ------
+        RoboEarthError
+            The worker ended (end of the pipe) before its reply was whole.
+        """
+        try:
+            chunk = os.read(self._replies, _READ_SIZE)
+        except BlockingIOError:
+            return None
+        if not chunk:
             raise RoboEarthError("a query worker ended without answering; see the server log",
                                  code="query_worker_failed")
+        frame = self._frames.feed(chunk)
+        if frame is None:
+            return None
         reply = pickle.loads(frame)
         if reply[0] in ("ok", "error"):
             self.baseline_mib = reply[-1]
@@ -422,9 +470,34 @@ class _Worker:
                 pass
 
 
-def _settle(future: asyncio.Future, value: bool) -> None:
+def _settle(future: asyncio.Future) -> None:
     if not future.done():
-        future.set_result(value)
+        future.set_result(None)
+
+
+class _Frames:
+    """The bytes read from a worker's pipe, cut into length-prefixed frames."""
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+
+    @property
+    def begun(self) -> bool:
+        """Part of a frame has arrived."""
+        return bool(self._buffer)
+
+    def feed(self, data: bytes) -> bytes | None:
+        """Add ``data``; the first whole frame, taken out, or ``None`` while it is not."""
+        self._buffer += data
+        if len(self._buffer) < _HEADER.size:
+            return None
+        (length,) = _HEADER.unpack_from(self._buffer)
+        end = _HEADER.size + length
+        if len(self._buffer) < end:
+            return None
+        frame = bytes(self._buffer[_HEADER.size:end])
+        del self._buffer[:end]
+        return frame
 
 
 def _statm_mib(statm: bytes) -> float:
