@@ -9,6 +9,12 @@ is closed) and must arrive within ``http_head_timeout`` seconds of the connectio
 or the request's first byte (408, then closed). Bytes are counted as they are handed to
 the parser while the head is incomplete: at most one read (256 KiB) more than the limit is
 ever held.
+
+uvicorn also writes a response's head and its body with two ``send`` calls: two segments,
+and on loopback two wake-ups of the client, which reads the head and then waits for the
+body. A head whose ``Content-Length`` is known is held here until the body's first write
+and goes out with it (:class:`_HeadWithBody`): for ``benchmarks/sparql.py``'s short
+queries, one system call and one wake-up of the client fewer per answer.
 """
 
 from __future__ import annotations
@@ -60,6 +66,9 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = False
         self._stop_head_clock()
         super().on_headers_complete()
+        # Not for an upgrade (no new cycle), nor for HEAD: uvicorn writes no body for it.
+        if self.cycle is not None and self.cycle.scope is self.scope and self.scope["method"] != "HEAD":
+            self.cycle.transport = _HeadWithBody(self.transport, self.cycle)
 
     def _start_head_clock(self) -> None:
         self._stop_head_clock()
@@ -83,3 +92,52 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
                              b"content-length: %d\r\nconnection: close\r\n\r\n%s"
                              % (status, reason, len(body), body))
         self.transport.close()
+
+
+#: Up to this size a held head and the body's first write are joined into one buffer;
+#: past it they are handed over as two (one ``writev`` under uvloop), not copied.
+_JOINED = 64 * 1024
+
+
+class _HeadWithBody:
+    """A response cycle's view of the connection's transport: the head of a response with
+    a ``Content-Length`` (uvicorn's first write once the response has started, with
+    ``chunked_encoding`` False) waits for the next write or for the connection's close
+    and goes out with it. A chunked response (a stream, whose body may come much later)
+    and anything written before the response starts (``100 Continue``) pass at once."""
+
+    __slots__ = ("_transport", "_cycle", "_head", "_head_seen")
+
+    def __init__(self, transport: asyncio.Transport, cycle) -> None:
+        self._transport = transport
+        self._cycle = cycle
+        self._head: bytes | None = None
+        self._head_seen = False
+
+    def write(self, data: bytes) -> None:
+        head = self._head
+        if head is not None:
+            self._head = None
+            if len(head) + len(data) <= _JOINED:
+                self._transport.write(b"".join((head, data)))
+            else:
+                self._transport.writelines((head, data))
+        elif (not self._head_seen and self._cycle.response_started
+              and self._cycle.chunked_encoding is False):
+            self._head_seen = True
+            self._head = data
+        else:
+            self._head_seen = self._head_seen or self._cycle.response_started
+            self._transport.write(data)
+
+    def close(self) -> None:
+        self._flush()
+        self._transport.close()
+
+    def _flush(self) -> None:
+        if self._head is not None:
+            head, self._head = self._head, None
+            self._transport.write(head)
+
+    def __getattr__(self, name: str):  # is_closing, get_extra_info, ...
+        return getattr(self._transport, name)

@@ -5,6 +5,7 @@ loopback, and the server must answer others meanwhile, its memory flat.
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -167,3 +168,56 @@ def test_heads_under_the_limit_bodies_of_any_size_and_pipelined_requests_are_ser
         time.sleep(HEAD_TIMEOUT + 0.5)  # idle, between requests: the keep-alive's time, not the head's
         connection.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\nGET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         assert all(answer.startswith(b"HTTP/1.1 200 ") for answer in _responses(connection, 2))
+
+
+# -- a response's head goes out with its body (server.http1._HeadWithBody) ----------------
+
+def _writes(pid: int) -> int:
+    """How many write system calls ``pid`` has made (``/proc/PID/io``: write, writev ...)."""
+    with open(f"/proc/{pid}/io") as io:
+        return next(int(line.split()[1]) for line in io if line.startswith("syscw:"))
+
+
+def test_an_answer_is_written_to_its_client_in_one_system_call(server):
+    # uvicorn alone writes the head and the body in two. A short query costs the server's
+    # process two writes: the job to its query worker, and the whole answer to the client.
+    query = b"GET /sparql?query=ASK%7B%7D HTTP/1.1\r\nHost: x\r\nAccept: text/csv\r\n\r\n"
+    with socket.create_connection(server.address) as connection:
+        for _ in range(5):  # the query workers started
+            connection.sendall(query)
+            _responses(connection, 1)
+        wait_until_settled(server.pid)
+        before = _writes(server.pid)
+        for _ in range(50):
+            connection.sendall(query)
+            (answer,) = _responses(connection, 1)
+            assert answer.startswith(b"HTTP/1.1 200 ") and answer.endswith(b"true"), answer[:300]
+        assert (_writes(server.pid) - before) / 50 < 2.5
+
+
+def test_large_answers_head_requests_and_chunked_streams_are_whole(server):
+    rows = 5000  # a JSON answer of some 200 KB: the head and the body are handed over apart
+    values = "%20".join(str(number) for number in range(rows))
+    with socket.create_connection(server.address) as connection:
+        connection.sendall(b"GET /sparql?query=SELECT%20%3Fi%20%7BVALUES%20%3Fi%20%7B" + values.encode()
+                           + b"%7D%7D HTTP/1.1\r\nHost: x\r\nAccept: application/sparql-results+json\r\n\r\n")
+        (answer,) = _responses(connection, 1)
+        head, body = answer.split(b"\r\n\r\n", 1)
+        assert head.startswith(b"HTTP/1.1 200 ") and len(body) > 64 * 1024
+        assert len(json.loads(body)["results"]["bindings"]) == rows
+        # A HEAD's answer is a head alone, and the connection goes on.
+        connection.sendall(b"HEAD /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        received = b""
+        while b"\r\n\r\n" not in received:
+            received += connection.recv(65536)
+        assert received.startswith(b"HTTP/1.1 200 ") and received.endswith(b"\r\n\r\n")
+        connection.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        (answer,) = _responses(connection, 1)
+        assert answer.startswith(b"HTTP/1.1 200 ")
+    # A stream (chunked, no length) has its head sent before any of its body: the event
+    # stream of changes answers with its head at once and its events as they come.
+    request = urllib.request.Request(server.url + "/api/events", headers={"Accept": "text/event-stream"})
+    started = time.monotonic()
+    with urllib.request.urlopen(request, timeout=10) as response:
+        assert response.status == 200 and response.headers["Content-Type"].startswith("text/event-stream")
+        assert time.monotonic() - started < 5
