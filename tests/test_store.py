@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import pytest
@@ -201,6 +202,37 @@ def test_the_read_only_entry_point_enforces_the_row_limit(public):
     with pytest.raises(BadInput) as caught:
         public.public_query(f"SELECT ?s WHERE {{ ?s <{RDFS.label}> ?o }}")
     assert caught.value.code == "too_many_rows"
+
+
+_FORMAT_TYPES = {"json": "application/sparql-results+json", "xml": "application/sparql-results+xml",
+                 "csv": "text/csv", "tsv": "text/tab-separated-values"}
+
+
+def _rows_in(answer, name: str) -> int:
+    if name == "json":
+        return len(json.loads(answer.body)["results"]["bindings"])
+    if name == "xml":
+        return answer.body.count(b"<result>") + answer.body.count(b"<result/>")
+    return answer.body.decode().count("\n") - 1  # CSV, TSV: the header, then a line a row
+
+
+@pytest.mark.parametrize("name", _FORMAT_TYPES)
+def test_the_row_limit_holds_in_every_format_for_the_shortest_and_longer_rows(public, name):
+    # Solutions short enough are written in their format without counting rows: empty
+    # ones are the fewest bytes a row can take, so one row over the limit must still be
+    # refused, and as many as the limit answered, whichever way they are written.
+    limit = public.settings.query_row_limit
+    for value in ("UNDEF", '"' + "x" * 200 + '"'):
+        for count in (0, 1, limit, limit + 1):
+            text = f"SELECT ?x WHERE {{ VALUES ?x {{ {' '.join([value] * count)} }} }}"
+            if count > limit:
+                with pytest.raises(BadInput) as caught:
+                    public.public_answer(text, accept=_FORMAT_TYPES[name])
+                assert caught.value.code == "too_many_rows", (value, count)
+            else:
+                answer = public.public_answer(text, accept=_FORMAT_TYPES[name])
+                assert answer.media_type == _FORMAT_TYPES[name]
+                assert _rows_in(answer, name) == count, (value, count, answer.body[:300])
 
 
 def test_the_default_graph_is_the_union_of_all_graphs(public):
