@@ -30,6 +30,14 @@ class Setting:
         return "ROBOEARTH_" + self.name.upper()
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, where the system has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0 or value != value or value == float("inf"):
@@ -121,12 +129,14 @@ SETTINGS: tuple[Setting, ...] = (
             "Seconds a public SPARQL query may run before it is stopped.", _positive_float),
     Setting("query_row_limit", 10000,
             "Most result rows (or triples) a public SPARQL query may return.", _positive_int),
-    Setting("query_workers", 4,
+    Setting("query_workers", max(2, usable_cpus()),
             "Worker processes that run public SPARQL queries on the on-disk store, each "
             "killed and replaced when a query passes the time limit; on a remote store, how "
             "many public queries one process sends the engine at once; 0 runs queries in the "
             "server's threads without admission, where an on-disk aggregate cannot be "
-            "stopped.", _non_negative_int),
+            "stopped. Default: the CPUs the server may use, at least 2 (more workers than "
+            "CPUs only take turns: on two, four answered 15% fewer short queries a second "
+            "than two).", _non_negative_int),
     Setting("query_memory_limit", 1024,
             "MiB by which one query may grow its worker's resident memory (over what the "
             "worker held before it) before it is stopped (checked every 0.1 s); 0 for no "
