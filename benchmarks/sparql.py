@@ -17,7 +17,9 @@ Run from the repository root (by hand, not by CI)::
    counted as an error, not in the rate.
 3. A runaway query (``SELECT (COUNT(*) ...) { ?a ?p ?o . ?b ?p ?o }``) against our
    endpoint with a 2 s time limit: when its error answer came, the latency of a short
-   query and of /healthz sent meanwhile, and the server's memory before and after.
+   query and of /healthz sent meanwhile by another client (the runaway's own client
+   holds its share of the workers, ``ROBOEARTH_QUERY_CLIENT_SHARE``: with two workers a
+   second query of its own waits), and the server's memory before and after.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ SHORT = ("PREFIX re: <http://www.roboearth.org/kb/mapservice#>\n"
          "SELECT ?kind ?height ?environment ?file WHERE { GRAPH <http://localhost:5000/kb/maps/%s> {\n"
          "  ?map re:mapKind ?kind ; re:minHeight ?height ; re:forEnvironment ?environment ;\n"
          "       roboearth:linkToMapFile ?file } }")
+#: The address of the client that sends short queries while another's runaway runs.
+OTHER_CLIENT = "127.0.0.2"
 RUNAWAY = "SELECT (COUNT(*) AS ?c) WHERE { ?a ?p ?o . ?b ?p ?o }"
 ACCEPT = {"Accept": "application/sparql-results+json"}
 
@@ -217,8 +221,10 @@ def throughput(data: Path, copy: Path, runs: int, seconds: float, clients: int) 
 
 def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
             seconds: float, settle: int | None = None) -> dict[str, tuple[float, float]]:
-    """Load each of ``targets`` (name -> (host:port, path)) once to warm it (the service
-    starts its query workers), wait until the process ``settle`` and its children are idle
+    """Load each of ``targets`` (name -> (host:port, path)) for one run's ``seconds`` to
+    warm it (the service starts its query workers; every process reads the maps' pages
+    into its caches: after a warm-up of one second the first run of each was up to 40%
+    slower than the next), wait until the process ``settle`` and its children are idle
     (the service's own start-up work done: kernels loaded, workers imported), then ``runs``
     times each in turn, printing every run; return
     name -> (median answers/s, median of the runs' median latencies in ms), and under
@@ -226,7 +232,7 @@ def compare(targets: dict[str, tuple[str, str]], runs: int, clients: int,
     the run right next to it: on a machine whose speed drifts, steadier than the ratio of
     the medians), with its lowest and highest."""
     for host, path in targets.values():
-        load(host, path, clients, 1.0)
+        load(host, path, clients, seconds)
     if settle is not None:
         wait_until_settled(settle)
     figures: dict[str, list[tuple[float, float]]] = {name: [] for name in targets}
@@ -257,8 +263,8 @@ def runaway(data: Path) -> None:
     with running_server(data, data / "server-runaway.log", production=True, environment=environment) as ours:
         host, port = ours.url.removeprefix("http://").rsplit(":", 1)
 
-        def get(path: str) -> tuple[int, float]:
-            connection = http.client.HTTPConnection(host, int(port), timeout=60)
+        def get(path: str, source: str = "127.0.0.1") -> tuple[int, float]:
+            connection = http.client.HTTPConnection(host, int(port), timeout=60, source_address=(source, 0))
             started = time.monotonic()
             try:
                 connection.request("GET", path, headers=ACCEPT)
@@ -280,9 +286,9 @@ def runaway(data: Path) -> None:
         thread.start()
         time.sleep(0.3)
         during = {"short query": [], "/healthz": []}
-        while thread.is_alive():
-            during["short query"].append(get(short)[1])
-            during["/healthz"].append(get("/healthz")[1])
+        while thread.is_alive():  # another client: the runaway's own waits for its share
+            during["short query"].append(get(short, OTHER_CLIENT)[1])
+            during["/healthz"].append(get("/healthz", OTHER_CLIENT)[1])
             time.sleep(0.02)
         thread.join()
         time.sleep(1.5)  # the replacement worker has started
