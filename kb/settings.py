@@ -160,6 +160,13 @@ SETTINGS: tuple[Setting, ...] = (
             "Seconds the production server waits for a request's whole head (request line and "
             "headers) once a connection opens or a request begins; then 408 and closed.",
             _positive_float),
+    Setting("http_body_timeout", 20.0,
+            "Seconds the production server gives a request's body to begin arriving; each "
+            "byte received adds time at http_body_min_rate. A body slower than that is "
+            "answered 408 and its connection closed.", _positive_float),
+    Setting("http_body_min_rate", 500,
+            "Bytes per second a request's body must arrive at, on average, once its first "
+            "http_body_timeout seconds are spent.", _positive_int),
     Setting("max_upload_bytes", 64 * 1024 * 1024,
             "Largest accepted upload (OctoMap, description, map image), in bytes.", _positive_int),
     Setting("description_max_xml_depth", 64,

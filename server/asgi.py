@@ -14,7 +14,9 @@
   answered a median of 6% fewer queries per second over seven interleaved runs, within
   the noise of the machine it was measured on).
 - Everything else (pages, the API, a browser opening a query URL, a body without a
-  length or over the upload limit) goes to Flask, in ``web_threads`` threads (a2wsgi).
+  length or over the upload limit) goes to Flask, in ``web_threads`` threads (a2wsgi),
+  once its body has been read whole on the loop (:func:`_read_whole_body`): a client
+  that trickles an upload holds no thread (``server.http1`` cuts it off in the end).
 
 On shutdown (ASGI lifespan) the knowledge base is closed: the store flushed, the query
 workers ended.
@@ -33,6 +35,7 @@ import asyncio
 import io
 import json
 import logging
+import tempfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -68,6 +71,10 @@ def create_asgi_app(config: Mapping[str, Any] | None = None):
               and scope["method"] in ("GET", "POST")
               and await _answer_query(scope, receive, send, knowledge_base, body_limit)):
             pass
+        elif scope["type"] == "http":
+            replayed = await _read_whole_body(scope, receive, send, body_limit)
+            if replayed is not None:
+                await pages(scope, replayed, send)
         else:
             await pages(scope, receive, send)
 
@@ -125,6 +132,66 @@ async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -
                 + [(b"content-length", str(len(payload)).encode())]})
     await send({"type": "http.response.body", "body": payload})
     return True
+
+
+#: A body held for Flask stays in memory up to this size, past it in a temporary file.
+_BODY_IN_MEMORY = 1 << 20
+#: The size of the pieces a held body is handed to Flask in.
+_BODY_PIECE = 1 << 16
+
+
+async def _read_whole_body(scope, receive, send, limit: int):
+    """Read the request's body whole on the loop, so that a Flask thread never waits for a
+    slow client (``server.http1`` bounds how slow); the ``receive`` that hands it to
+    Flask, or ``None`` when it was answered here (413) or the client went away.
+
+    A request without a body, or one whose ``Content-Length`` is over ``limit`` (Flask
+    refuses it 413 without reading), is passed on as it is."""
+    length = None
+    chunked = False
+    for name, value in scope["headers"]:
+        name = name.lower()
+        if name == b"content-length":
+            length = value
+        elif name == b"transfer-encoding":
+            chunked = True
+    if not chunked and (length is None or length in (b"0", b"")
+                        or not length.isdigit() or int(length) > limit):
+        return receive
+    held = tempfile.SpooledTemporaryFile(max_size=_BODY_IN_MEMORY)
+    size = 0
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            held.close()
+            return None
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > limit:  # a chunked body (a length over it is Flask's)
+            held.close()
+            error = PayloadTooLarge(f"the request body is over the upload limit of {limit} bytes")
+            payload = json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
+            await send({"type": "http.response.start", "status": error.status,
+                        "headers": [(b"content-type", b"application/json"),
+                                    (b"content-length", str(len(payload)).encode()),
+                                    (b"connection", b"close")]})
+            await send({"type": "http.response.body", "body": payload})
+            return None
+        held.write(chunk)
+        if not message.get("more_body", False):
+            break
+    held.seek(0)
+
+    async def replayed():
+        if held.closed:
+            return await receive()  # the body is all given: what comes is a disconnect
+        piece = held.read(_BODY_PIECE)
+        more = held.tell() < size
+        if not more:
+            held.close()
+        return {"type": "http.request", "body": piece, "more_body": more}
+
+    return replayed
 
 
 def _headers(scope) -> dict[str, str]:

@@ -10,6 +10,11 @@ or the request's first byte (408, then closed). Bytes are counted as they are ha
 the parser while the head is incomplete: at most one read (256 KiB) more than the limit is
 ever held.
 
+A body must arrive within ``http_body_timeout`` seconds of the head's end plus one second
+for every ``http_body_min_rate`` bytes received (Apache's ``mod_reqtimeout`` rule; 408,
+then closed): a client that trickles an upload is cut off, and :mod:`server.asgi` reads a
+body whole before a thread takes the request, so meanwhile it holds none.
+
 uvicorn also writes a response's head and its body with two ``send`` calls: two segments,
 and on loopback two wake-ups of the client, which reads the head and then waits for the
 body. A head whose ``Content-Length`` is known is held here until the body's first write
@@ -28,9 +33,10 @@ from kb.settings import Settings
 
 
 @functools.cache
-def _bounds() -> tuple[int, float]:
+def _bounds() -> tuple[int, float, float, int]:
     settings = Settings.load()
-    return settings.http_head_limit, settings.http_head_timeout
+    return (settings.http_head_limit, settings.http_head_timeout,
+            settings.http_body_timeout, settings.http_body_min_rate)
 
 
 class BoundedHttpToolsProtocol(HttpToolsProtocol):
@@ -38,23 +44,43 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
-        self._head_limit, self._head_timeout = _bounds()
+        self._head_limit, self._head_timeout, self._body_timeout, self._body_min_rate = _bounds()
         self._in_head = True  # until the parser has read the whole head
         self._head_bytes = 0
         self._head_timer: asyncio.TimerHandle | None = None
+        self._in_body = False  # from the head's end until the message's
+        self._body_began = 0.0
+        self._body_bytes = 0
+        self._body_timer: asyncio.TimerHandle | None = None
         self._start_head_clock()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._stop_head_clock()
+        self._stop_body_clock()
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
-        if self._in_head and not self.transport.is_closing():
+        if self.transport.is_closing():
+            return
+        if self._in_head:
             self._head_bytes += len(data)
             if self._head_bytes > self._head_limit:
                 self._refuse(431, b"Request Header Fields Too Large",
                              f"the request's head is over {self._head_limit} bytes")
+        elif self._in_body and self._body_timer is None:
+            # Started only for a body still to come: a request whose whole message came
+            # in this read (every GET) costs no timer.
+            self._body_timer = self.loop.call_at(self._body_deadline(), self._body_too_slow)
+
+    def on_body(self, body: bytes) -> None:
+        self._body_bytes += len(body)
+        super().on_body(body)
+
+    def on_message_complete(self) -> None:
+        self._in_body = False
+        self._stop_body_clock()
+        super().on_message_complete()
 
     def on_message_begin(self) -> None:
         super().on_message_begin()
@@ -65,6 +91,9 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
     def on_headers_complete(self) -> None:
         self._in_head = False
         self._stop_head_clock()
+        self._in_body = True
+        self._body_began = self.loop.time()
+        self._body_bytes = 0
         super().on_headers_complete()
         # Not for an upgrade (no new cycle), nor for HEAD: uvicorn writes no body for it.
         if self.cycle is not None and self.cycle.scope is self.scope and self.scope["method"] != "HEAD":
@@ -84,6 +113,30 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         if self._in_head and not self.transport.is_closing():
             self._refuse(408, b"Request Timeout",
                          f"the request's head did not arrive within {self._head_timeout:g} s")
+
+    def _body_deadline(self) -> float:
+        """When the body must be whole by, at the bytes received so far."""
+        return self._body_began + self._body_timeout + self._body_bytes / self._body_min_rate
+
+    def _stop_body_clock(self) -> None:
+        if self._body_timer is not None:
+            self._body_timer.cancel()
+            self._body_timer = None
+
+    def _body_too_slow(self) -> None:
+        self._body_timer = None
+        if not self._in_body or self.transport.is_closing():
+            return
+        deadline = self._body_deadline()
+        if self.loop.time() < deadline:  # it kept coming: more time
+            self._body_timer = self.loop.call_at(deadline, self._body_too_slow)
+            return
+        message = (f"the request's body came slower than {self._body_min_rate} bytes/s after "
+                   f"its first {self._body_timeout:g} s")
+        if self.cycle is not None and self.cycle.response_started:
+            self.transport.close()  # an answer is on its way: it cannot be replaced
+        else:
+            self._refuse(408, b"Request Timeout", message)
 
     def _refuse(self, status: int, reason: bytes, message: str) -> None:
         self._stop_head_clock()

@@ -1,5 +1,5 @@
 """The production server bounds every request's head (server.http1): its size and the time
-it may take to arrive. Each attack is sent for real to uvicorn serving server.asgi on
+it may take to arrive; and a body's pace, read whole before a thread takes the request. Each attack is sent for real to uvicorn serving server.asgi on
 loopback, and the server must answer others meanwhile, its memory flat.
 """
 
@@ -17,13 +17,19 @@ from tests.live_server import rss_mib, running_server, wait_until_settled
 
 HEAD_LIMIT = 16 * 1024
 HEAD_TIMEOUT = 1.5
+BODY_TIMEOUT = 2.5
+BODY_MIN_RATE = 1000
+WEB_THREADS = 4
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("heads")
     environment = {"ROBOEARTH_HTTP_HEAD_LIMIT": str(HEAD_LIMIT),
-                   "ROBOEARTH_HTTP_HEAD_TIMEOUT": str(HEAD_TIMEOUT)}
+                   "ROBOEARTH_HTTP_HEAD_TIMEOUT": str(HEAD_TIMEOUT),
+                   "ROBOEARTH_HTTP_BODY_TIMEOUT": str(BODY_TIMEOUT),
+                   "ROBOEARTH_HTTP_BODY_MIN_RATE": str(BODY_MIN_RATE),
+                   "ROBOEARTH_WEB_THREADS": str(WEB_THREADS)}
     with running_server(root / "data", root / "server.log", environment=environment,
                         production=True) as live:
         host, port = live.url.removeprefix("http://").rsplit(":", 1)
@@ -221,3 +227,70 @@ def test_large_answers_head_requests_and_chunked_streams_are_whole(server):
     with urllib.request.urlopen(request, timeout=10) as response:
         assert response.status == 200 and response.headers["Content-Type"].startswith("text/event-stream")
         assert time.monotonic() - started < 5
+
+
+# -- bodies: read whole on the loop, at a bounded pace ------------------------------------
+
+_UPLOAD_HEAD = (b"POST /validate HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=XX\r\n"
+                b"Content-Length: 100000\r\n\r\n--XX\r\nContent-Disposition: form-data; name=\"file\"; "
+                b"filename=\"robot.owl\"\r\n\r\n<rdf:RDF")
+
+
+def test_trickled_uploads_hold_no_thread_and_are_cut_off_with_408(server):
+    # Twice as many uploads as the server has threads for pages, each stalled after its
+    # first bytes (the public /validate page reads its body): before, they stopped every
+    # page, /healthz and map request until they ended, which they never did.
+    stalled = [socket.create_connection(server.address) for _ in range(2 * WEB_THREADS)]
+    started = time.monotonic()
+    try:
+        for connection in stalled:
+            connection.sendall(_UPLOAD_HEAD)
+        time.sleep(0.3)
+        meanwhile = [_healthz(server) for _ in range(5)]
+        with urllib.request.urlopen(server.url + "/validate", timeout=10) as page:
+            assert page.status == 200
+        # Long before the uploads are cut off (a thread held by one would be freed then).
+        assert time.monotonic() - started < BODY_TIMEOUT - 0.5 and max(meanwhile) < 0.5
+        answers = [_answer(connection) for connection in stalled]
+    finally:
+        for connection in stalled:
+            connection.close()
+    assert all(answer.startswith(b"HTTP/1.1 408 ") for answer in answers), answers[0][:300]
+    assert b"slower than 1000 bytes/s" in answers[0]
+    assert BODY_TIMEOUT - 0.2 < time.monotonic() - started < BODY_TIMEOUT + 5
+
+
+def test_a_body_that_keeps_its_pace_is_read_whole_however_long_it_takes(server):
+    # 4,000 bytes over four seconds, past the body timeout: each second's 1,000 bytes buy
+    # a second more, so the upload is read and the page answers it.
+    document = (b'<?xml version="1.0"?><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+                + b"<!-- " + b"p" * 3700 + b" -->" + b"</rdf:RDF>")
+    body = (b'--XX\r\nContent-Disposition: form-data; name="file"; filename="robot.owl"\r\n\r\n'
+            + document + b"\r\n--XX--\r\n")
+    step = len(body) // 4 + 1
+    pieces = [body[index:index + step] for index in range(0, len(body), step)]
+    with socket.create_connection(server.address) as connection:
+        connection.sendall(b"POST /validate HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; "
+                           b"boundary=XX\r\nContent-Length: %d\r\n\r\n" % len(body))
+        for piece in pieces:
+            connection.sendall(piece)
+            time.sleep(1.0)
+        (answer,) = _responses(connection, 1)
+    assert not answer.startswith(b"HTTP/1.1 408 "), answer[:300]
+    assert b"slower than" not in answer
+
+
+def test_a_chunked_upload_over_the_limit_is_refused_413_on_the_loop(server):
+    limit = 64 * 1024 * 1024  # the default upload limit
+    piece = b"%x\r\n%s\r\n" % (1 << 20, b"c" * (1 << 20))
+    with socket.create_connection(server.address) as connection:
+        connection.sendall(b"POST /validate HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; "
+                           b"boundary=XX\r\nTransfer-Encoding: chunked\r\n\r\n")
+        try:
+            for _ in range(limit // (1 << 20) + 2):
+                connection.sendall(piece)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        answer = _answer(connection)
+    assert answer.startswith(b"HTTP/1.1 413 "), answer[:300]
+    assert b"payload_too_large" in answer or b"upload limit" in answer
