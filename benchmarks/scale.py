@@ -78,7 +78,7 @@ def sparql_remote(data: Path, copy: Path, runs: int, seconds: float, clients: in
         subprocess.run(["cp", "-r", str(copy), str(location)], check=True)
     process, host = engine(location, data / "engine.log")
     try:
-        # The default admission (4 places to the engine, a queue of 16), as production runs.
+        # The default admission (a place to the engine per CPU, at least 2; a queue of 16), as production runs.
         env = {"ROBOEARTH_STORE": f"http://{host}/query", "ROBOEARTH_STORE_UPDATE": f"http://{host}/update",
                "ROBOEARTH_QUERY_TIME_LIMIT": str(ENGINE_TIMEOUT)}
         with running_server(data / "remote-data", data / "server-remote.log", environment=env,

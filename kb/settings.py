@@ -135,7 +135,7 @@ SETTINGS: tuple[Setting, ...] = (
             "many public queries one process sends the engine at once; 0 runs queries in the "
             "server's threads without admission, where an on-disk aggregate cannot be "
             "stopped. Default: the CPUs the server may use, at least 2 (more workers than "
-            "CPUs only take turns: on two, four answered 15% fewer short queries a second "
+            "CPUs only take turns: on two, four answered 10% fewer short queries a second "
             "than two).", _non_negative_int),
     Setting("query_memory_limit", 1024,
             "MiB by which one query may grow its worker's resident memory (over what the "
