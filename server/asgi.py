@@ -63,6 +63,9 @@ def create_asgi_app(config: Mapping[str, Any] | None = None):
     knowledge_base = flask_app.extensions["roboearth"]
     pages = WSGIMiddleware(flask_app, workers=knowledge_base.settings.web_threads)
     body_limit = flask_app.config["MAX_CONTENT_LENGTH"]
+    # As many bodies are read at once as Flask has threads for (at most that many uploads
+    # held on disk); the others wait their turn, their body clocks running.
+    reading_bodies = asyncio.Semaphore(knowledge_base.settings.web_threads)
 
     async def application(scope, receive, send) -> None:
         if scope["type"] == "lifespan":
@@ -72,9 +75,14 @@ def create_asgi_app(config: Mapping[str, Any] | None = None):
               and await _answer_query(scope, receive, send, knowledge_base, body_limit)):
             pass
         elif scope["type"] == "http":
-            replayed = await _read_whole_body(scope, receive, send, body_limit)
-            if replayed is not None:
-                await pages(scope, replayed, send)
+            replayed = await _read_whole_body(scope, receive, send, body_limit, reading_bodies)
+            if replayed is receive:
+                await pages(scope, receive, send)
+            elif replayed is not None:
+                try:
+                    await pages(scope, replayed, send)
+                finally:
+                    replayed.close()
         else:
             await pages(scope, receive, send)
 
@@ -140,10 +148,11 @@ _BODY_IN_MEMORY = 1 << 20
 _BODY_PIECE = 1 << 16
 
 
-async def _read_whole_body(scope, receive, send, limit: int):
+async def _read_whole_body(scope, receive, send, limit: int, turns: asyncio.Semaphore):
     """Read the request's body whole on the loop, so that a Flask thread never waits for a
     slow client (``server.http1`` bounds how slow); the ``receive`` that hands it to
-    Flask, or ``None`` when it was answered here (413) or the client went away.
+    Flask, or ``None`` when it was answered here (413) or the client went away. Bodies
+    are read in ``turns`` (what each holds: up to ``limit`` bytes, on disk past 1 MiB).
 
     A request without a body, or one whose ``Content-Length`` is over ``limit`` (Flask
     refuses it 413 without reading), is passed on as it is."""
@@ -158,17 +167,10 @@ async def _read_whole_body(scope, receive, send, limit: int):
     if not chunked and (length is None or length in (b"0", b"")
                         or not length.isdigit() or int(length) > limit):
         return receive
-    held = tempfile.SpooledTemporaryFile(max_size=_BODY_IN_MEMORY)
-    size = 0
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            held.close()
-            return None
-        chunk = message.get("body", b"")
-        size += len(chunk)
-        if size > limit:  # a chunked body (a length over it is Flask's)
-            held.close()
+    async with turns:
+        held, size = await _hold_body(receive, limit)
+    if held is None:
+        if size > limit:
             error = PayloadTooLarge(f"the request body is over the upload limit of {limit} bytes")
             payload = json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
             await send({"type": "http.response.start", "status": error.status,
@@ -176,22 +178,50 @@ async def _read_whole_body(scope, receive, send, limit: int):
                                     (b"content-length", str(len(payload)).encode()),
                                     (b"connection", b"close")]})
             await send({"type": "http.response.body", "body": payload})
-            return None
-        held.write(chunk)
-        if not message.get("more_body", False):
-            break
-    held.seek(0)
+        return None
 
-    async def replayed():
-        if held.closed:
-            return await receive()  # the body is all given: what comes is a disconnect
-        piece = held.read(_BODY_PIECE)
-        more = held.tell() < size
+    return _HeldBody(held, size, receive)
+
+
+class _HeldBody:
+    """An ASGI ``receive`` that gives a body read before, then what the client sends
+    (a disconnect). :meth:`close` drops what Flask did not read (its temporary file)."""
+
+    def __init__(self, held, size: int, receive) -> None:
+        self._held, self._size, self._receive = held, size, receive
+
+    async def __call__(self):
+        if self._held.closed:
+            return await self._receive()
+        piece = self._held.read(_BODY_PIECE)
+        more = self._held.tell() < self._size
         if not more:
-            held.close()
+            self._held.close()
         return {"type": "http.request", "body": piece, "more_body": more}
 
-    return replayed
+    def close(self) -> None:
+        self._held.close()
+
+
+async def _hold_body(receive, limit: int):
+    """(the body in a file at its start, its size); ``(None, size)`` if the client went
+    away or it grew past ``limit`` (a chunked body: a length over it is Flask's)."""
+    held = tempfile.SpooledTemporaryFile(max_size=_BODY_IN_MEMORY)
+    size = 0
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            held.close()
+            return None, size
+        chunk = message.get("body", b"")
+        size += len(chunk)
+        if size > limit:
+            held.close()
+            return None, size
+        held.write(chunk)
+        if not message.get("more_body", False):
+            held.seek(0)
+            return held, size
 
 
 def _headers(scope) -> dict[str, str]:

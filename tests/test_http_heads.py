@@ -232,7 +232,7 @@ def test_large_answers_head_requests_and_chunked_streams_are_whole(server):
 # -- bodies: read whole on the loop, at a bounded pace ------------------------------------
 
 _UPLOAD_HEAD = (b"POST /validate HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=XX\r\n"
-                b"Content-Length: 100000\r\n\r\n--XX\r\nContent-Disposition: form-data; name=\"file\"; "
+                b"Content-Length: 100000\r\n\r\n--XX\r\nContent-Disposition: form-data; name=\"description\"; "
                 b"filename=\"robot.owl\"\r\n\r\n<rdf:RDF")
 
 
@@ -263,10 +263,7 @@ def test_trickled_uploads_hold_no_thread_and_are_cut_off_with_408(server):
 def test_a_body_that_keeps_its_pace_is_read_whole_however_long_it_takes(server):
     # 4,000 bytes over four seconds, past the body timeout: each second's 1,000 bytes buy
     # a second more, so the upload is read and the page answers it.
-    document = (b'<?xml version="1.0"?><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
-                + b"<!-- " + b"p" * 3700 + b" -->" + b"</rdf:RDF>")
-    body = (b'--XX\r\nContent-Disposition: form-data; name="file"; filename="robot.owl"\r\n\r\n'
-            + document + b"\r\n--XX--\r\n")
+    body = _upload_body(3700)
     step = len(body) // 4 + 1
     pieces = [body[index:index + step] for index in range(0, len(body), step)]
     with socket.create_connection(server.address) as connection:
@@ -276,8 +273,23 @@ def test_a_body_that_keeps_its_pace_is_read_whole_however_long_it_takes(server):
             connection.sendall(piece)
             time.sleep(1.0)
         (answer,) = _responses(connection, 1)
-    assert not answer.startswith(b"HTTP/1.1 408 "), answer[:300]
-    assert b"slower than" not in answer
+    assert answer.startswith(b"HTTP/1.1 200 "), answer[:300]  # the page validated it
+
+
+def _upload_body(size: int) -> bytes:
+    document = (b'<?xml version="1.0"?><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+                + b"<!-- " + b"p" * size + b" -->" + b"</rdf:RDF>")
+    return (b'--XX\r\nContent-Disposition: form-data; name="description"; filename="robot.owl"\r\n\r\n'
+            + document + b"\r\n--XX--\r\n")
+
+
+def test_a_body_past_a_mebibyte_is_held_in_a_file_and_reaches_flask_whole(server):
+    # 3 MB: over what is kept in memory, so it is read into a temporary file first.
+    request = urllib.request.Request(server.url + "/validate", data=_upload_body(3_000_000),
+                                     headers={"Content-Type": "multipart/form-data; boundary=XX"})
+    with urllib.request.urlopen(request, timeout=30) as response:
+        assert response.status == 200
+        assert b"choose a file" not in response.read()
 
 
 def test_a_chunked_upload_over_the_limit_is_refused_413_on_the_loop(server):
