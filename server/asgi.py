@@ -125,21 +125,29 @@ async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -
                                                           **query_options(parameters))
         response_headers, payload = answer_headers(answer), answer.body
     except RoboEarthError as error:
-        status = error.status
-        response_headers = [("Content-Type", "application/json"), *error_headers(error).items()]
-        payload = json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
+        status, response_headers, payload = _error_answer(error)
     except Exception:
         log.exception("unhandled error")
         status = 500
         response_headers = [("Content-Type", "application/json")]
         payload = (b'{"error":{"code":"internal_error","message":'
                    b'"internal server error; see the server log"}}\n')
+    await _send_whole(send, status, response_headers, payload)
+    return True
+
+
+def _error_answer(error: RoboEarthError) -> tuple[int, list[tuple[str, str]], bytes]:
+    """The status, headers and JSON body that answer ``error``, as the Flask side does."""
+    headers = [("Content-Type", "application/json"), *error_headers(error).items()]
+    return error.status, headers, json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
+
+
+async def _send_whole(send, status: int, headers: list[tuple[str, str]], payload: bytes) -> None:
     await send({"type": "http.response.start", "status": status,
                 "headers": [(name.lower().encode("latin-1"), value.encode("latin-1"))
-                            for name, value in response_headers]
+                            for name, value in headers]
                 + [(b"content-length", str(len(payload)).encode())]})
     await send({"type": "http.response.body", "body": payload})
-    return True
 
 
 #: A body held for Flask stays in memory up to this size, past it in a temporary file.
@@ -156,30 +164,23 @@ async def _read_whole_body(scope, receive, send, limit: int, turns: asyncio.Sema
 
     A request without a body, or one whose ``Content-Length`` is over ``limit`` (Flask
     refuses it 413 without reading), is passed on as it is."""
-    length = None
-    chunked = False
-    for name, value in scope["headers"]:
-        name = name.lower()
-        if name == b"content-length":
-            length = value
-        elif name == b"transfer-encoding":
-            chunked = True
-    if not chunked and (length is None or length in (b"0", b"")
-                        or not length.isdigit() or int(length) > limit):
+    headers = _headers(scope)
+    length = headers.get("content-length", "")
+    if "transfer-encoding" not in headers and (not length.isdigit() or not 0 < int(length) <= limit):
         return receive
-    async with turns:
-        held, size = await _hold_body(receive, limit)
-    if held is None:
-        if size > limit:
-            error = PayloadTooLarge(f"the request body is over the upload limit of {limit} bytes")
-            payload = json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
-            await send({"type": "http.response.start", "status": error.status,
-                        "headers": [(b"content-type", b"application/json"),
-                                    (b"content-length", str(len(payload)).encode()),
-                                    (b"connection", b"close")]})
-            await send({"type": "http.response.body", "body": payload})
+    held = tempfile.SpooledTemporaryFile(max_size=_BODY_IN_MEMORY)
+    try:
+        async with turns:
+            size = await _receive_body(receive, limit, held.write)
+    except PayloadTooLarge as error:  # a chunked body (a length over the limit is Flask's)
+        held.close()
+        status, response_headers, payload = _error_answer(error)
+        await _send_whole(send, status, [*response_headers, ("Connection", "close")], payload)
         return None
-
+    if size is None:  # the client went away
+        held.close()
+        return None
+    held.seek(0)
     return _HeldBody(held, size, receive)
 
 
@@ -203,27 +204,6 @@ class _HeldBody:
         self._held.close()
 
 
-async def _hold_body(receive, limit: int):
-    """(the body in a file at its start, its size); ``(None, size)`` if the client went
-    away or it grew past ``limit`` (a chunked body: a length over it is Flask's)."""
-    held = tempfile.SpooledTemporaryFile(max_size=_BODY_IN_MEMORY)
-    size = 0
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            held.close()
-            return None, size
-        chunk = message.get("body", b"")
-        size += len(chunk)
-        if size > limit:
-            held.close()
-            return None, size
-        held.write(chunk)
-        if not message.get("more_body", False):
-            held.seek(0)
-            return held, size
-
-
 def _headers(scope) -> dict[str, str]:
     """The request's headers by lower-case name (repeated ones joined, as WSGI does)."""
     headers: dict[str, str] = {}
@@ -236,18 +216,32 @@ def _headers(scope) -> dict[str, str]:
 async def _body(receive, limit: int) -> bytes | None:
     """The request body (the server holds it to its Content-Length, checked against
     ``limit`` before); ``None`` if the client disconnected first."""
-    chunks, size = [], 0
+    chunks: list[bytes] = []
+    size = await _receive_body(receive, limit, chunks.append)
+    return None if size is None else b"".join(chunks)
+
+
+async def _receive_body(receive, limit: int, write) -> int | None:
+    """Hand the request's body to ``write`` as it arrives; its size, or ``None`` if the
+    client disconnected first.
+
+    Raises
+    ------
+    PayloadTooLarge
+        The body grew past ``limit`` bytes.
+    """
+    size = 0
     while True:
         message = await receive()
         if message["type"] == "http.disconnect":
             return None
         chunk = message.get("body", b"")
         size += len(chunk)
-        if size > limit:  # never through a server that keeps to Content-Length
+        if size > limit:
             raise PayloadTooLarge(f"the request body is over the upload limit of {limit} bytes")
-        chunks.append(chunk)
+        write(chunk)
         if not message.get("more_body", False):
-            return b"".join(chunks)
+            return size
 
 
 def _environ(scope, headers: dict[str, str], body: bytes) -> dict:

@@ -61,16 +61,16 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
-        if self.transport.is_closing():
-            return
         if self._in_head:
-            self._head_bytes += len(data)
-            if self._head_bytes > self._head_limit:
-                self._refuse(431, b"Request Header Fields Too Large",
-                             f"the request's head is over {self._head_limit} bytes")
-        elif self._in_body and self._body_timer is None:
-            # Started only for a body still to come: a request whose whole message came
-            # in this read (every GET) costs no timer.
+            if not self.transport.is_closing():
+                self._head_bytes += len(data)
+                if self._head_bytes > self._head_limit:
+                    self._refuse(431, b"Request Header Fields Too Large",
+                                 f"the request's head is over {self._head_limit} bytes")
+        elif self._in_body and self._body_timer is None and not self.transport.is_closing():
+            # Started only for a body still to come, in the read that ended the head: a
+            # request whose whole message came in one read (every GET) costs no clock.
+            self._body_began = self.loop.time()
             self._body_timer = self.loop.call_at(self._body_deadline(), self._body_too_slow)
 
     def on_body(self, body: bytes) -> None:
@@ -92,7 +92,6 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = False
         self._stop_head_clock()
         self._in_body = True
-        self._body_began = self.loop.time()
         self._body_bytes = 0
         super().on_headers_complete()
         # Not for an upgrade (no new cycle), nor for HEAD: uvicorn writes no body for it.
@@ -180,7 +179,6 @@ class _HeadWithBody:
             self._head_seen = True
             self._head = data
         else:
-            self._head_seen = self._head_seen or self._cycle.response_started
             self._transport.write(data)
 
     def close(self) -> None:

@@ -358,13 +358,9 @@ class _Worker:
         poller = select.poll()
         poller.register(self._replies, select.POLLIN | select.POLLHUP | select.POLLERR)
         while True:
-            remaining = deadline - time.monotonic()
-            if self._frames.begun:
-                wait = _MEMORY_CHECK_INTERVAL  # the rest of a reply that has begun
-            elif remaining <= 0:
+            wait = self._next_wait(deadline, memory_limit_mib)
+            if wait is None:
                 return None
-            else:
-                wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
             if poller.poll(max(1, int(wait * 1000))):
                 reply = self._read_available()
                 if reply is not None:
@@ -393,13 +389,9 @@ class _Worker:
         loop.add_reader(self._replies, readable)
         try:
             while not outcome:
-                remaining = deadline - time.monotonic()
-                if self._frames.begun:
-                    wait = _MEMORY_CHECK_INTERVAL  # the rest of a reply that has begun
-                elif remaining <= 0:
+                wait = self._next_wait(deadline, memory_limit_mib)
+                if wait is None:
                     return None
-                else:
-                    wait = min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
                 woken = loop.create_future()
                 waiting.append(woken)
                 timer = loop.call_later(wait, _settle, woken)
@@ -415,6 +407,17 @@ class _Worker:
         if isinstance(outcome[0], RoboEarthError):
             raise outcome[0]
         return outcome[0]
+
+    def _next_wait(self, deadline: float, memory_limit_mib: int) -> float | None:
+        """Seconds to wait for the reply before looking at the worker's memory again;
+        ``None`` once ``deadline`` has passed with no reply begun (the rest of one that
+        has begun is waited for past it)."""
+        if self._frames.begun:
+            return _MEMORY_CHECK_INTERVAL
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return None
+        return min(remaining, _MEMORY_CHECK_INTERVAL) if memory_limit_mib else remaining
 
     def _read_available(self):
         """Read what the pipe holds; the reply once its frame is whole, else ``None``.
