@@ -20,6 +20,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import pytest
 
@@ -309,3 +310,60 @@ def test_behind_the_proxy_each_client_keeps_its_own_share_of_the_queries(proxy, 
     assert outcomes["b: waits"][0] == 200, outcomes["b: waits"]
     # 127.0.0.4 is its own client (not a, whose share is used up): it took the queue's last place.
     assert spoofed_status == 200
+
+
+def test_requests_a_backend_took_before_it_died_are_answered_by_the_other(proxy, tmp_path):
+    # A process that stops answering (SIGSTOP: hung, or dying slowly) still has its
+    # listening socket: the kernel accepts haproxy's connections into its queue and the
+    # requests wait there, sent, until the process is killed and its socket answers them
+    # with a reset. haproxy then sends reads, queries and map requests (the service
+    # answers them the same however often they come) to the other process instead of
+    # answering 502, and not a write: it may have been done.
+    with running_server(tmp_path / "one", tmp_path / "one.log", production=True) as one, \
+            running_server(tmp_path / "two", tmp_path / "two.log", production=True) as two:
+        front = proxy(one.url.removeprefix("http://"), two.url.removeprefix("http://"))
+        ask = urllib.parse.quote("ASK {}")
+        reads = [("GET", "/healthz", None, {}),
+                 ("GET", f"/sparql?query={ask}", None, {"Accept": "application/sparql-results+json"}),
+                 ("POST", "/sparql", b"ASK {}", {"Content-Type": "application/sparql-query",
+                                                 "Accept": "application/sparql-results+json"}),
+                 ("POST", "/api/map-requests", json.dumps({"environment": "nowhere", "robot": "x"}).encode(),
+                  {"Content-Type": "application/json"})] * 2  # round robin: each kind reaches both
+        write = ("POST", "/api/robots", b"{}", {"Content-Type": "application/json"})
+        os.kill(one.pid, signal.SIGSTOP)
+        try:
+            with ThreadPoolExecutor(32) as pool:
+                # Writes until one waits in the stopped process's queue (two answers the others).
+                writes = []
+                while _accept_queue(one.url) == 0:
+                    assert len(writes) < 20, "haproxy sent the stopped process nothing"
+                    writes.append(pool.submit(call, front + write[1], *write[::2], write[3]))
+                    time.sleep(0.05)
+                pending = [pool.submit(call, front + path, method, body, headers)
+                           for method, path, body, headers in reads]
+                deadline = time.monotonic() + 10
+                while _accept_queue(one.url) < 2:
+                    assert time.monotonic() < deadline, "haproxy sent the stopped process no read"
+                    time.sleep(0.02)
+                time.sleep(0.1)  # the rest of the round
+                os.kill(one.pid, signal.SIGKILL)
+                answers = [future.result() for future in pending]
+                written = sorted(future.result()[0] for future in writes)
+        finally:
+            os.kill(one.pid, signal.SIGKILL)
+    # The map request names an environment nobody stored: the other process's 404, not a 502.
+    assert [status for status, _ in answers] == [200, 200, 200, 404] * 2, answers
+    # The write the stopped process held is not sent again; the others were two's to refuse.
+    assert written == [401] * (len(writes) - 1) + [502], written
+
+
+def _accept_queue(url: str) -> int:
+    """Connections waiting in the accept queue of the socket listening at ``url``
+    (127.0.0.1 only), from /proc/net/tcp (a listening socket's rx_queue)."""
+    port = int(url.rsplit(":", 1)[1])
+    local = f"0100007F:{port:04X}"
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[1] == local and fields[3] == "0A":  # LISTEN
+            return int(fields[4].split(":")[1], 16)
+    return 0
