@@ -223,7 +223,7 @@ def test_an_event_stream_on_one_process_hears_a_write_through_the_other(remote, 
 
     from roboearth.client import Client
 
-    engine, store = remote
+    engine, _store = remote
     data = tmp_path / "data"
     env = {"ROBOEARTH_STORE": engine.query_url, "ROBOEARTH_STORE_UPDATE": engine.update_url,
            "ROBOEARTH_QUERY_WORKERS": "0", "ROBOEARTH_SSE_MAX_SECONDS": "30"}
