@@ -73,8 +73,10 @@ _START_LIMIT = 60.0
 _MEMORY_CHECK_INTERVAL = 0.1
 _PAGE_SIZE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 _OVER_MEMORY = object()
-#: Bytes read from a worker's pipe at a time.
-_READ_SIZE = 1 << 20
+#: Bytes read from a worker's pipe at a time: what a pipe holds (Linux: 64 KiB), which
+#: no read can pass. A larger buffer is only allocated and freed again: past malloc's
+#: mmap threshold (128 KiB) each read cost an mmap, an mremap and an munmap.
+_READ_SIZE = 1 << 16
 
 
 @dataclass(frozen=True)
