@@ -57,21 +57,29 @@ class ServiceRequest(Request):
 
     @cached_property
     def args(self) -> ImmutableMultiDict:
-        """The parameters werkzeug reads (``parse_qsl``: fields split at ``&``, ``+`` a
-        space, percent-escapes decoded as UTF-8), decoded in C where the query string is
-        ASCII, every ``%`` starts an escape and the bytes are UTF-8; else werkzeug's own."""
-        try:
-            fields = self.query_string.decode("ascii").split("&")
-            return self.parameter_storage_class(
-                (_unescaped(name), _unescaped(value))
-                for name, _, value in (field.partition("=") for field in fields if field))
-        except ValueError:  # a % that escapes nothing, a byte that is not ASCII or not UTF-8
-            pass
+        """The parameters werkzeug reads, decoded by :func:`url_parameters` where it can;
+        else werkzeug's own."""
+        fields = url_parameters(self.query_string)
+        if fields is not None:
+            return self.parameter_storage_class(fields)
         try:
             return super().args
         except UnicodeDecodeError as error:
             raise BadInput(f"the URL's query string is not valid UTF-8: {error}",
                            code="bad_encoding") from None
+
+
+def url_parameters(query_string: bytes) -> list[tuple[str, str]] | None:
+    """The parameters of a URL's query string as werkzeug reads them (``parse_qsl``:
+    fields split at ``&``, ``+`` a space, percent-escapes decoded as UTF-8), decoded in C;
+    ``None`` where that does not apply (a byte that is not ASCII, a ``%`` that escapes
+    nothing, escapes that do not spell UTF-8): werkzeug's reading decides then."""
+    try:
+        return [(_unescaped(name), _unescaped(value))
+                for name, _, value in (field.partition("=")
+                                       for field in query_string.decode("ascii").split("&") if field)]
+    except ValueError:  # UnicodeDecodeError included
+        return None
 
 
 def _unescaped(text: str) -> str:

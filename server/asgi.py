@@ -3,7 +3,9 @@
 ``create_asgi_app()`` wraps the Flask application of :func:`server.app.create_app`:
 
 - SPARQL queries (``GET`` and ``POST`` on ``/sparql``) are answered on the event loop:
-  the request is read with the same functions as the Flask view (``server.sparql``), the
+  the request is read with the same functions as the Flask view (``server.sparql``; a
+  SPARQL client's ``GET`` without building werkzeug's request: its URL parameters by
+  :func:`server.app.url_parameters`, which ``ServiceRequest.args`` reads too), the
   query waits for its place and its worker's answer without holding a thread
   (:meth:`kb.knowledge.KnowledgeBase.public_answer_async`), and errors are the same JSON.
   One thread then carries every query in flight: measured on two cores, the threads of a
@@ -40,15 +42,17 @@ from collections.abc import Mapping
 from typing import Any
 
 from a2wsgi import WSGIMiddleware
+from werkzeug.datastructures import MultiDict
 
 from kb.errors import PayloadTooLarge, RoboEarthError
 from kb.sparql.admission import QUERY_CLIENT
-from server.app import ServiceRequest, client_name, create_app
+from server.app import ServiceRequest, client_name, create_app, url_parameters
 from server.errors import error_headers
 from server.sparql import (
     answer_headers,
     browser_asking,
     query_options,
+    read_get_query,
     read_query_request,
 )
 
@@ -113,14 +117,21 @@ async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -
             return True
     else:
         body = b""
-    request = ServiceRequest(_environ(scope, headers, body))
     status, response_headers, payload = 200, [], b""
     try:
-        parameters, text = read_query_request(request)
-        if request.method == "GET" and browser_asking(request, parameters):
-            return False
-        QUERY_CLIENT.set(client_name(knowledge_base, request.headers.get("Authorization"),
-                                     request.remote_addr))
+        fields = None if scope["method"] == "POST" else url_parameters(scope["query_string"])
+        if fields is not None and "text/html" not in headers.get("accept", ""):
+            # A GET from a SPARQL client (no browser): read without werkzeug's request.
+            parameters = MultiDict(fields)
+            text = read_get_query(parameters)
+            address = (scope.get("client") or ("", 0))[0]
+        else:
+            request = ServiceRequest(_environ(scope, headers, body))
+            parameters, text = read_query_request(request)
+            if request.method == "GET" and browser_asking(request, parameters):
+                return False
+            address = request.remote_addr
+        QUERY_CLIENT.set(client_name(knowledge_base, headers.get("authorization"), address))
         answer = await knowledge_base.public_answer_async(text, accept=headers.get("accept"),
                                                           **query_options(parameters))
         response_headers, payload = answer_headers(answer), answer.body

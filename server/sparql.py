@@ -82,9 +82,7 @@ def read_query_request(request: Request) -> tuple[MultiDict, str]:
     """
     if request.method == "GET":
         parameters = MultiDict(request.args)
-        if "update" in parameters:
-            raise BadInput(_READ_ONLY, code="update_refused")
-        return parameters, _one_query(parameters)
+        return parameters, read_get_query(parameters)
     media_type = request.mimetype
     if media_type == _FORM:
         # The protocol's test suite puts default-graph-uri in the URL of a form POST too.
@@ -111,6 +109,19 @@ def read_query_request(request: Request) -> tuple[MultiDict, str]:
         return parameters, text
     raise UnsupportedMediaType(
         f"POST a query as {_FORM} (query=...) or as {_QUERY}, not as {media_type or 'an untyped body'}")
+
+
+def read_get_query(parameters: MultiDict) -> str:
+    """The one query text of a ``GET`` request's URL ``parameters``.
+
+    Raises
+    ------
+    BadInput
+        No query, more than one, or an update.
+    """
+    if "update" in parameters:
+        raise BadInput(_READ_ONLY, code="update_refused")
+    return _one_query(parameters)
 
 
 def _one_query(parameters: MultiDict) -> str:

@@ -432,6 +432,25 @@ def test_missing_and_empty_queries_are_400(client):
                        headers={"Content-Type": DIRECT}).status_code == 400
 
 
+def test_a_get_query_string_is_read_as_werkzeug_reads_it(client):
+    # The production server reads a SPARQL client's GET without werkzeug's request (its
+    # own reading of the query string, werkzeug's where that one does not apply): the
+    # same answers and refusals on every path.
+    def code(query_string: bytes) -> str:
+        return client.get("/sparql?" + query_string.decode("latin-1")).get_json()["error"]["code"]
+
+    assert code(b"query=ASK%20%7B%7D&query=ASK%20%7B%7D") == "multiple_queries"
+    assert code(b"update=INSERT%20DATA%20%7B%7D&query=ASK%20%7B%7D") == "update_refused"
+    # Escapes that do not spell UTF-8 are werkzeug's to read: a replacement character.
+    assert code(b"query=ASK%20%7B%7D%ff") == "sparql_syntax"
+    assert code(b"Query=ASK%20%7B%7D") == "missing_query"    # names are case-sensitive
+    # A % that escapes nothing stays a %, as werkzeug reads it: here inside a string.
+    response = client.get("/sparql?query=ASK%20%7B%20FILTER(%22a%%22%20!=%20%22%22)%20%7D")
+    assert response.status_code == 200 and _boolean(response) is True
+    plus = client.get("/sparql?query=ASK+%7B%7D&format=json")  # + is a space
+    assert plus.status_code == 200 and plus.mimetype == "application/sparql-results+json"
+
+
 def test_the_row_limit_refuses_a_bigger_answer(client):
     text = "SELECT ?n WHERE { VALUES ?n { " + " ".join(str(n) for n in range(51)) + " } }"
     response = client.get(f"/sparql?query={_q(text)}")
