@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import http.client
 import json
+import os
+import signal
 import threading
 import time
 import urllib.error
@@ -347,6 +349,52 @@ def test_answers_larger_than_the_pipe_arrive_whole_in_threads_and_on_event_loops
             assert rows_in(run(knowledge_base.public_answer_async(query))) == rows
             assert rows_in(knowledge_base.public_answer(query)) == rows  # the same worker, in a thread
         assert knowledge_base._worker_pool().killed == 0
+    finally:
+        knowledge_base.close()
+
+
+def test_the_loop_keeps_watching_a_workers_pipe_only_while_it_is_the_loops(tmp_path):
+    """The event loop goes on watching a worker's pipe after a reply (no registration per
+    answer); a thread that takes the worker gets its own reply, a worker that dies idle
+    does not make the loop spin on its closed pipe, and a killed worker's replacement
+    (its pipes likely under the same descriptor numbers) answers on the loop."""
+    import asyncio
+
+    import uvloop
+
+    knowledge_base = KnowledgeBase(Settings.load(
+        {"data": str(tmp_path / "data"), "query_time_limit": 1.0, "query_workers": 1}, environ={}))
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+        pool = knowledge_base._worker_pool()
+        # The same worker, watched by the loop, answers a thread while the loop runs.
+        in_thread = await loop.run_in_executor(
+            None, lambda: knowledge_base.public_answer("SELECT ?n { VALUES ?n { 1 2 3 } }"))
+        assert len(json.loads(in_thread.body)["results"]["bindings"]) == 3
+        assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+
+        # It dies while idle: its pipe ends, and the loop stops watching it.
+        (first,) = pool.worker_pids()
+        os.kill(first, signal.SIGKILL)
+        spent = time.thread_time()
+        await asyncio.sleep(0.5)
+        assert time.thread_time() - spent < 0.2, "the loop spun on a dead worker's pipe"
+        with pytest.raises(RoboEarthError) as failed:
+            await knowledge_base.public_answer_async("ASK {}")
+        assert failed.value.code == "query_worker_failed"
+
+        # A runaway is killed on the loop; the replacement answers there, then in a thread.
+        with pytest.raises(QueryTimeout):
+            await knowledge_base.public_answer_async(ENDLESS)
+        assert (await knowledge_base.public_answer_async("ASK {}")).body.endswith(b"true}")
+        assert (await loop.run_in_executor(None, lambda: knowledge_base.public_answer("ASK {}"))
+                ).body.endswith(b"true}")
+        assert pool.killed == 1 and first not in pool.worker_pids()
+
+    try:
+        uvloop.run(scenario())
     finally:
         knowledge_base.close()
 

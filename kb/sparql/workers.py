@@ -171,6 +171,7 @@ class QueryWorkerPool:
         loop = asyncio.get_running_loop()
 
         async def discard(worker: _Worker, generation: int) -> None:
+            worker.forget_reader()  # here, on its loop: the executor's thread need not ask it
             await loop.run_in_executor(None, self._discard, worker, generation)
 
         async with self.admission.admitted_async(client):
@@ -316,6 +317,13 @@ class _Worker:
         self._replies = process.stdout.fileno()
         os.set_blocking(self._replies, False)
         self._frames = _Frames()
+        # An event loop that read a reply keeps watching the pipe (registering and
+        # unregistering it cost each answer an ioctl and epoll_ctl calls): the loop it
+        # is registered with, the coroutine's future it wakes, what it read.
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._woken: asyncio.Future | None = None
+        self._outcome: list = []  # the reply, or the error that ended the worker
+        self._awaited = False  # a coroutine of that loop waits for a reply
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
@@ -372,43 +380,79 @@ class _Worker:
 
     async def receive_async(self, deadline: float, memory_limit_mib: int = 0):
         """:meth:`receive` without blocking the event loop: the loop reads the pipe as
-        the reply arrives."""
+        the reply arrives (and goes on watching it for the next: :meth:`forget_reader`)."""
         loop = asyncio.get_running_loop()
-        outcome: list = []  # the reply, or the error that ended the worker
-        waiting: list[asyncio.Future] = []
-
-        def readable() -> None:
-            if outcome:
-                return
-            try:
-                reply = self._read_available()
-            except RoboEarthError as error:
-                reply = error
-            if reply is not None:
-                outcome.append(reply)
-                _settle(waiting[-1])
-
-        loop.add_reader(self._replies, readable)
+        if self._loop is not loop:
+            self.forget_reader()
+            loop.add_reader(self._replies, self._readable)
+            self._loop = loop
+        outcome = self._outcome
+        outcome.clear()
+        self._awaited = True
         try:
             while not outcome:
                 wait = self._next_wait(deadline, memory_limit_mib)
                 if wait is None:
                     return None
-                woken = loop.create_future()
-                waiting.append(woken)
+                self._woken = woken = loop.create_future()
                 timer = loop.call_later(wait, _settle, woken)
                 try:
                     await woken
                 finally:
                     timer.cancel()
-                    waiting.pop()
+                    self._woken = None
                 if not outcome and self._over(memory_limit_mib):
                     return _OVER_MEMORY
         finally:
+            self._awaited = False
+        reply = outcome.pop()
+        if isinstance(reply, RoboEarthError):
+            raise reply
+        return reply
+
+    def _readable(self) -> None:
+        """The loop's reader: a reply for the coroutine waiting, or, when none waits (a
+        thread took this worker, or it ended while idle), the end of the watch: the loop
+        never reads what is not its own, nor wakes again and again for it."""
+        if not self._awaited:
+            self.forget_reader()
+            return
+        if self._outcome:
+            return
+        try:
+            reply = self._read_available()
+        except RoboEarthError as error:
+            reply = error
+        if reply is not None:
+            self._outcome.append(reply)
+            if self._woken is not None:
+                _settle(self._woken)
+
+    def forget_reader(self) -> None:
+        """Stop the event loop's watch on the pipe: on the loop's thread at once, from
+        another through the loop (waiting for it, at most a second), before the pipe is
+        closed: a closed descriptor's number is soon another's."""
+        loop, self._loop = self._loop, None
+        if loop is None or loop.is_closed():
+            return
+        try:
+            on_loop = asyncio.get_running_loop() is loop
+        except RuntimeError:  # no loop runs in this thread
+            on_loop = False
+        if on_loop:
             loop.remove_reader(self._replies)
-        if isinstance(outcome[0], RoboEarthError):
-            raise outcome[0]
-        return outcome[0]
+            return
+        done = threading.Event()
+
+        def remove() -> None:
+            loop.remove_reader(self._replies)
+            done.set()
+
+        try:
+            loop.call_soon_threadsafe(remove)
+        except RuntimeError:  # closed meanwhile
+            return
+        done.wait(1.0)
 
     def _next_wait(self, deadline: float, memory_limit_mib: int) -> float | None:
         """Seconds to wait for the reply before looking at the worker's memory again;
@@ -468,6 +512,7 @@ class _Worker:
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait()
+        self.forget_reader()  # before the pipe it watches is closed
         for pipe in (self.process.stdin, self.process.stdout):
             try:
                 pipe.close()
