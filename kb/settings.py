@@ -265,6 +265,9 @@ class Settings(Mapping[str, Any]):
             raise BadInput(f"unknown setting(s): {', '.join(sorted(unknown))}", code="unknown_setting")
         self._values = {setting.name: setting.default for setting in SETTINGS}
         self._values.update(values)
+        # Read as plain attributes (no __getattr__ call: the event loop reads several per
+        # public query); no setting is named like a method (checked below the class).
+        self.__dict__.update(self._values)
 
     @classmethod
     def load(cls, overrides: Mapping[str, Any] | None = None,
@@ -290,11 +293,10 @@ class Settings(Mapping[str, Any]):
     def replace(self, **changes: Any) -> Settings:
         return Settings.load({**self._values, **changes}, environ={})
 
-    def __getattr__(self, name: str) -> Any:
-        try:
-            return self.__dict__["_values"][name]
-        except KeyError:
-            raise AttributeError(name) from None
+    def __setattr__(self, name: str, value: Any) -> None:
+        if "_values" in self.__dict__:
+            raise AttributeError(f"settings are immutable: {name!r} cannot be set")
+        super().__setattr__(name, value)
 
     def __getitem__(self, name: str) -> Any:
         return self._values[name]
@@ -307,6 +309,11 @@ class Settings(Mapping[str, Any]):
 
     def __repr__(self) -> str:
         return f"Settings({self._values!r})"
+
+
+_SHADOWED = {setting.name for setting in SETTINGS} & set(dir(Settings))
+if _SHADOWED:  # read as attributes, they would hide the methods
+    raise RuntimeError(f"settings named like a method of Settings: {sorted(_SHADOWED)}")
 
 
 def _parse(setting: Setting, text: str, source: str) -> Any:
