@@ -20,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import math
 import threading
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -80,10 +80,13 @@ class Admission:
         self.places_per_client = max(1, math.floor(client_share * size))
         self.waiting_per_client = max(1, math.floor(client_share * queue_size)) if queue_size else 0
         self._what = what
-        self._changed = threading.Condition()
+        # Held as the plain lock where no thread waits on the condition (the coroutines'
+        # path): a C call, not the condition's Python-level __enter__ and __exit__.
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
         self._closed = False
         self._waiting: deque[_Waiter] = deque()  # first come first
-        self._held: Counter[str] = Counter()  # client -> places it holds
+        self._held: dict[str, int] = {}  # client -> places it holds (only clients holding any)
         self._taken = 0  # places held, by every client
 
     @contextmanager
@@ -134,7 +137,7 @@ class Admission:
 
     async def _admit_async(self, client: str) -> None:
         # The lock is held for microseconds by anyone: no need to leave the loop for it.
-        with self._changed:
+        with self._lock:
             waiter = self._take_or_queue(client, asyncio.get_running_loop())
         if waiter is None:
             return
@@ -143,7 +146,7 @@ class Admission:
             if not waiter.granted:  # woken by close()
                 self._check_open()
         except BaseException:  # its caller went away (cancelled), or the gate closed
-            with self._changed:
+            with self._lock:
                 self._give_up(waiter)
             raise
 
@@ -158,8 +161,8 @@ class Admission:
             The queue, or this client's share of it, is full.
         """
         self._check_open()
-        if (self._taken < self.size and self._held[client] < self.places_per_client
-                and self._first_eligible() is None):
+        if (self._taken < self.size and self._held.get(client, 0) < self.places_per_client
+                and (not self._waiting or self._first_eligible() is None)):
             self._hold(client)
             return None
         mine = sum(1 for waiter in self._waiting if waiter.client == client)
@@ -183,7 +186,7 @@ class Admission:
             self._waiting.remove(waiter)
 
     def _release(self, client: str) -> None:
-        with self._changed:
+        with self._lock:
             self._put_back(client)
 
     def _put_back(self, client: str) -> None:
@@ -191,19 +194,21 @@ class Admission:
         self._hand_on()
 
     def _hold(self, client: str) -> None:
-        self._held[client] += 1
+        self._held[client] = self._held.get(client, 0) + 1
         self._taken += 1
 
     def _unhold(self, client: str) -> None:
-        self._held[client] -= 1
-        if not self._held[client]:
+        left = self._held[client] - 1
+        if left:
+            self._held[client] = left
+        else:
             del self._held[client]
         self._taken -= 1
 
     def _hand_on(self) -> None:
         """Hand the free places to the first waiters under their client's share."""
         threads = False
-        while self._taken < self.size:
+        while self._waiting and self._taken < self.size:
             waiter = self._first_eligible()
             if waiter is None:
                 break
@@ -221,7 +226,7 @@ class Admission:
     def _first_eligible(self) -> _Waiter | None:
         """The first waiter whose client holds less than its share (others are passed over)."""
         for waiter in self._waiting:
-            if self._held[waiter.client] < self.places_per_client:
+            if self._held.get(waiter.client, 0) < self.places_per_client:
                 return waiter
         return None
 
