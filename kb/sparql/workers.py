@@ -52,8 +52,8 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import kb.errors
 from kb.errors import QueryTimeout, QueryTooLarge, RoboEarthError, StoreUnavailable
@@ -79,9 +79,9 @@ _OVER_MEMORY = object()
 _READ_SIZE = 1 << 16
 
 
-@dataclass(frozen=True)
-class QueryJob:
-    """One public query, as plain data a worker can unpickle without the server."""
+class QueryJob(NamedTuple):
+    """One public query, as plain data: it goes to a worker as a plain tuple (pickled
+    faster than a class's instance, and unpickled without it)."""
 
     text: str
     formats: Negotiated
@@ -357,7 +357,7 @@ class _Worker:
         self.ready = True
 
     def send(self, job: QueryJob) -> None:
-        _write_frame(self.process.stdin, pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
+        _write_frame(self.process.stdin, pickle.dumps(tuple(job), protocol=pickle.HIGHEST_PROTOCOL))
 
     def receive(self, deadline: float, memory_limit_mib: int = 0):
         """The worker's reply; ``None`` if none began to arrive before ``deadline``;
@@ -671,7 +671,7 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
         frame = _read_frame(jobs)
         if frame is None:
             return
-        job: QueryJob = pickle.loads(frame)
+        job = QueryJob(*pickle.loads(frame))
         try:
             if job.generation != opened_at:
                 store.reopen()
