@@ -526,7 +526,8 @@ def _settle(future: asyncio.Future) -> None:
 
 
 class _Frames:
-    """The bytes read from a worker's pipe, cut into length-prefixed frames."""
+    """The bytes read from a pipe between the server and a worker, cut into length-prefixed
+    frames (jobs one way, replies the other)."""
 
     def __init__(self) -> None:
         self._buffer = bytearray()
@@ -571,23 +572,17 @@ def _write_frame(pipe, payload: bytes) -> None:
     pipe.flush()
 
 
-def _read_exactly(pipe, count: int) -> bytes | None:
-    chunks = []
-    while count:
-        chunk = pipe.read(count)
+def _read_frame(pipe, frames: _Frames) -> bytes | None:
+    """The next whole frame from the blocking ``pipe``, read as it comes into ``frames``
+    (a job is written in one go: one read, not one for its length and one for the rest);
+    ``None`` at the end of the pipe."""
+    frame = frames.feed(b"")
+    while frame is None:
+        chunk = pipe.read(_READ_SIZE)
         if not chunk:
             return None
-        chunks.append(chunk)
-        count -= len(chunk)
-    return b"".join(chunks)
-
-
-def _read_frame(pipe) -> bytes | None:
-    header = _read_exactly(pipe, _HEADER.size)
-    if header is None:
-        return None
-    (length,) = _HEADER.unpack(header)
-    return _read_exactly(pipe, length)
+        frame = frames.feed(chunk)
+    return frame
 
 
 # -- the worker process -----------------------------------------------------------------
@@ -655,6 +650,7 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
     replies = os.fdopen(os.dup(sys.stdout.fileno()), "wb", buffering=0)
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())
     jobs = os.fdopen(os.dup(sys.stdin.fileno()), "rb", buffering=0)
+    frames = _Frames()
 
     store = OxigraphStore(store_path, read_only=True)
     opened_at = generation
@@ -668,7 +664,7 @@ def _serve(store_path: str, generation: int, parent: int) -> None:
 
     _write_frame(replies, pickle.dumps(("ready", resident()), protocol=pickle.HIGHEST_PROTOCOL))
     while True:
-        frame = _read_frame(jobs)
+        frame = _read_frame(jobs, frames)
         if frame is None:
             return
         job = QueryJob(*pickle.loads(frame))
