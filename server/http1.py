@@ -48,6 +48,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = True  # until the parser has read the whole head
         self._head_bytes = 0
         self._head_timer: asyncio.TimerHandle | None = None
+        self._head_deadline = 0.0
         self._in_body = False  # from the head's end until the message's
         self._body_began = 0.0
         self._body_bytes = 0
@@ -89,8 +90,7 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         self._start_head_clock()
 
     def on_headers_complete(self) -> None:
-        self._in_head = False
-        self._stop_head_clock()
+        self._in_head = False  # the head clock's timer, if it fires, finds nothing to do
         self._in_body = True
         self._body_bytes = 0
         super().on_headers_complete()
@@ -99,8 +99,11 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
             self.cycle.transport = _HeadWithBody(self.transport, self.cycle)
 
     def _start_head_clock(self) -> None:
-        self._stop_head_clock()
-        self._head_timer = self.loop.call_later(self._head_timeout, self._head_too_slow)
+        # One timer a connection, not one a request: it is moved on when it fires before
+        # the head's deadline (a later request's), and dropped when no head is awaited.
+        self._head_deadline = self.loop.time() + self._head_timeout
+        if self._head_timer is None:
+            self._head_timer = self.loop.call_at(self._head_deadline, self._head_too_slow)
 
     def _stop_head_clock(self) -> None:
         if self._head_timer is not None:
@@ -109,7 +112,11 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
 
     def _head_too_slow(self) -> None:
         self._head_timer = None
-        if self._in_head and not self.transport.is_closing():
+        if not self._in_head or self.transport.is_closing():
+            return
+        if self.loop.time() < self._head_deadline:  # a later request's head: its own time
+            self._head_timer = self.loop.call_at(self._head_deadline, self._head_too_slow)
+        else:
             self._refuse(408, b"Request Timeout",
                          f"the request's head did not arrive within {self._head_timeout:g} s")
 
