@@ -34,6 +34,7 @@ Run it with::
 from __future__ import annotations
 
 import asyncio
+import functools
 import io
 import json
 import logging
@@ -46,6 +47,7 @@ from werkzeug.datastructures import MultiDict
 
 from kb.errors import PayloadTooLarge, RoboEarthError
 from kb.sparql.admission import QUERY_CLIENT
+from kb.sparql.results import Answer
 from server.app import ServiceRequest, client_name, create_app, url_parameters
 from server.errors import error_headers
 from server.sparql import (
@@ -134,30 +136,39 @@ async def _answer_query(scope, receive, send, knowledge_base, body_limit: int) -
         QUERY_CLIENT.set(client_name(knowledge_base, headers.get("authorization"), address))
         answer = await knowledge_base.public_answer_async(text, accept=headers.get("accept"),
                                                           **query_options(parameters))
-        response_headers, payload = answer_headers(answer), answer.body
+        response_headers, payload = _answer_head(answer.media_type), answer.body
     except RoboEarthError as error:
         status, response_headers, payload = _error_answer(error)
     except Exception:
         log.exception("unhandled error")
         status = 500
-        response_headers = [("Content-Type", "application/json")]
+        response_headers = [(b"content-type", b"application/json")]
         payload = (b'{"error":{"code":"internal_error","message":'
                    b'"internal server error; see the server log"}}\n')
     await _send_whole(send, status, response_headers, payload)
     return True
 
 
-def _error_answer(error: RoboEarthError) -> tuple[int, list[tuple[str, str]], bytes]:
+def _error_answer(error: RoboEarthError) -> tuple[int, list[tuple[bytes, bytes]], bytes]:
     """The status, headers and JSON body that answer ``error``, as the Flask side does."""
-    headers = [("Content-Type", "application/json"), *error_headers(error).items()]
+    headers = _encoded([("Content-Type", "application/json"), *error_headers(error).items()])
     return error.status, headers, json.dumps(error.to_json(), separators=(",", ":")).encode() + b"\n"
 
 
-async def _send_whole(send, status: int, headers: list[tuple[str, str]], payload: bytes) -> None:
+@functools.lru_cache(maxsize=64)
+def _answer_head(media_type: str) -> list[tuple[bytes, bytes]]:
+    """The headers of a 200 that carries an answer in ``media_type``, encoded once (the
+    few media types there are)."""
+    return _encoded(answer_headers(Answer(b"", media_type)))
+
+
+def _encoded(headers: list[tuple[str, str]]) -> list[tuple[bytes, bytes]]:
+    return [(name.lower().encode("latin-1"), value.encode("latin-1")) for name, value in headers]
+
+
+async def _send_whole(send, status: int, headers: list[tuple[bytes, bytes]], payload: bytes) -> None:
     await send({"type": "http.response.start", "status": status,
-                "headers": [(name.lower().encode("latin-1"), value.encode("latin-1"))
-                            for name, value in headers]
-                + [(b"content-length", str(len(payload)).encode())]})
+                "headers": [*headers, (b"content-length", b"%d" % len(payload))]})
     await send({"type": "http.response.body", "body": payload})
 
 
@@ -186,7 +197,7 @@ async def _read_whole_body(scope, receive, send, limit: int, turns: asyncio.Sema
     except PayloadTooLarge as error:  # a chunked body (a length over the limit is Flask's)
         held.close()
         status, response_headers, payload = _error_answer(error)
-        await _send_whole(send, status, [*response_headers, ("Connection", "close")], payload)
+        await _send_whole(send, status, [*response_headers, (b"connection", b"close")], payload)
         return None
     if size is None:  # the client went away
         held.close()
