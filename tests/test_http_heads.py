@@ -148,6 +148,32 @@ def test_a_head_sent_a_byte_at_a_time_is_cut_off_with_408(server):
     assert max(meanwhile) < 2  # others were answered all along
 
 
+def test_on_a_kept_connection_each_heads_clock_starts_with_its_first_byte(server):
+    # One timer serves a connection's heads: armed for the first request's head, it fires
+    # while the second's (begun a second later) trickles in, and waits for that one's own
+    # deadline before refusing it.
+    connection = socket.create_connection(server.address)
+    try:
+        connection.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        (answer,) = _responses(connection, 1)
+        assert answer.startswith(b"HTTP/1.1 200 ")
+        time.sleep(1.0)
+        started = time.monotonic()
+        for byte in b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"s" * 100:
+            try:
+                connection.sendall(bytes([byte]))
+            except (BrokenPipeError, ConnectionResetError):
+                break
+            time.sleep(0.1)
+            if time.monotonic() - started > HEAD_TIMEOUT + 5:
+                break
+        answer = _answer(connection)
+    finally:
+        connection.close()
+    assert answer.startswith(b"HTTP/1.1 408 "), answer[:200]
+    assert HEAD_TIMEOUT - 0.2 < time.monotonic() - started < HEAD_TIMEOUT + 3
+
+
 def test_a_connection_that_sends_nothing_is_closed_after_the_head_timeout(server):
     with socket.create_connection(server.address) as connection:
         started = time.monotonic()
