@@ -20,7 +20,6 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import pytest
 
@@ -323,47 +322,37 @@ def test_requests_a_backend_took_before_it_died_are_answered_by_the_other(proxy,
             running_server(tmp_path / "two", tmp_path / "two.log", production=True) as two:
         front = proxy(one.url.removeprefix("http://"), two.url.removeprefix("http://"))
         ask = urllib.parse.quote("ASK {}")
+        write = ("POST", "/api/robots", b"{}", {"Content-Type": "application/json"})
         reads = [("GET", "/healthz", None, {}),
                  ("GET", f"/sparql?query={ask}", None, {"Accept": "application/sparql-results+json"}),
                  ("POST", "/sparql", b"ASK {}", {"Content-Type": "application/sparql-query",
                                                  "Accept": "application/sparql-results+json"}),
                  ("POST", "/api/map-requests", json.dumps({"environment": "nowhere", "robot": "x"}).encode(),
                   {"Content-Type": "application/json"})] * 2  # round robin: each kind reaches both
-        write = ("POST", "/api/robots", b"{}", {"Content-Type": "application/json"})
+        killed_at = [float("inf")]
+
+        def sent(method: str, path: str, body: bytes | None, headers: dict) -> tuple[int, bool]:
+            """The status, and whether it came only after the kill (the stopped one held it)."""
+            status, _ = call(front + path, method, body, headers)
+            return status, time.monotonic() > killed_at[0]
+
         os.kill(one.pid, signal.SIGSTOP)
         try:
-            with ThreadPoolExecutor(32) as pool:
-                # Writes until one waits in the stopped process's queue (two answers the others).
-                writes = []
-                while _accept_queue(one.url) == 0:
-                    assert len(writes) < 20, "haproxy sent the stopped process nothing"
-                    writes.append(pool.submit(call, front + write[1], *write[::2], write[3]))
-                    time.sleep(0.05)
-                pending = [pool.submit(call, front + path, method, body, headers)
-                           for method, path, body, headers in reads]
-                deadline = time.monotonic() + 10
-                while _accept_queue(one.url) < 2:
-                    assert time.monotonic() < deadline, "haproxy sent the stopped process no read"
+            with ThreadPoolExecutor(len(reads) + 2) as pool:
+                futures = []
+                for request in (write, write, *reads):  # two writes in a row: one to each
+                    futures.append(pool.submit(sent, *request))
                     time.sleep(0.02)
-                time.sleep(0.1)  # the rest of the round
+                time.sleep(1.0)  # the other process has answered what it took
+                killed_at[0] = time.monotonic()
                 os.kill(one.pid, signal.SIGKILL)
-                answers = [future.result() for future in pending]
-                written = sorted(future.result()[0] for future in writes)
+                outcomes = [future.result() for future in futures]
         finally:
             os.kill(one.pid, signal.SIGKILL)
-    # The map request names an environment nobody stored: the other process's 404, not a 502.
-    assert [status for status, _ in answers] == [200, 200, 200, 404] * 2, answers
-    # The write the stopped process held is not sent again; the others were two's to refuse.
-    assert written == [401] * (len(writes) - 1) + [502], written
-
-
-def _accept_queue(url: str) -> int:
-    """Connections waiting in the accept queue of the socket listening at ``url``
-    (127.0.0.1 only), from /proc/net/tcp (a listening socket's rx_queue)."""
-    port = int(url.rsplit(":", 1)[1])
-    local = f"0100007F:{port:04X}"
-    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
-        fields = line.split()
-        if fields[1] == local and fields[3] == "0A":  # LISTEN
-            return int(fields[4].split(":")[1], 16)
-    return 0
+    writes, answered = outcomes[:2], outcomes[2:]
+    # The write the stopped process held is not sent again (502); the other was two's to refuse.
+    assert sorted(writes) == [(401, False), (502, True)], writes
+    # Every read is answered, those it held included: the map request names an environment
+    # nobody stored (the other process's 404, not a 502).
+    assert [status for status, _ in answered] == [200, 200, 200, 404] * 2, answered
+    assert any(held for _, held in answered), "the stopped process held no read"
