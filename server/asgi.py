@@ -47,7 +47,6 @@ from werkzeug.datastructures import MultiDict
 
 from kb.errors import PayloadTooLarge, RoboEarthError
 from kb.sparql.admission import QUERY_CLIENT
-from kb.sparql.results import Answer
 from server.app import ServiceRequest, client_name, create_app, url_parameters
 from server.errors import error_headers
 from server.sparql import (
@@ -159,7 +158,7 @@ def _error_answer(error: RoboEarthError) -> tuple[int, list[tuple[bytes, bytes]]
 def _answer_head(media_type: str) -> list[tuple[bytes, bytes]]:
     """The headers of a 200 that carries an answer in ``media_type``, encoded once (the
     few media types there are)."""
-    return _encoded(answer_headers(Answer(b"", media_type)))
+    return _encoded(answer_headers(media_type))
 
 
 def _encoded(headers: list[tuple[str, str]]) -> list[tuple[bytes, bytes]]:

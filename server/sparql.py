@@ -40,7 +40,7 @@ def endpoint():
         return redirect(url_for("ui.query", query=text), code=303)
     answer = current_kb().public_answer(text, accept=request.headers.get("Accept"),
                                         **query_options(parameters))
-    return Response(answer.body, status=200, headers=answer_headers(answer))
+    return Response(answer.body, status=200, headers=answer_headers(answer.media_type))
 
 
 def query_options(parameters: MultiDict) -> dict:
@@ -51,9 +51,9 @@ def query_options(parameters: MultiDict) -> dict:
             "named_graphs": parameters.getlist("named-graph-uri") or None}
 
 
-def answer_headers(answer) -> list[tuple[str, str]]:
-    """The headers of a 200 that carries ``answer`` (a :class:`kb.sparql.results.Answer`)."""
-    content_type = answer.media_type
+def answer_headers(media_type: str) -> list[tuple[str, str]]:
+    """The headers of a 200 that carries an answer in ``media_type``."""
+    content_type = media_type
     if content_type.startswith("text/"):
         content_type += "; charset=utf-8"
     return [("Content-Type", content_type), ("Vary", "Accept")]

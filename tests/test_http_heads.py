@@ -125,24 +125,31 @@ def test_an_endless_head_is_refused_with_431_and_memory_stays_flat(server, piece
     assert meanwhile and max(meanwhile) < 2
 
 
+def _trickled_head(connection: socket.socket, between=lambda: None) -> tuple[bytes, float]:
+    """Send a head a byte every 0.1 s (calling ``between`` after each) until the server
+    stops taking it or its timeout is well past; its answer, and the seconds from the
+    first byte to the answer."""
+    started = time.monotonic()
+    for byte in b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"s" * 100:
+        try:
+            connection.sendall(bytes([byte]))
+        except (BrokenPipeError, ConnectionResetError):
+            break
+        between()
+        time.sleep(0.1)
+        if time.monotonic() - started > HEAD_TIMEOUT + 5:
+            break
+    answer = _answer(connection)
+    return answer, time.monotonic() - started
+
+
 def test_a_head_sent_a_byte_at_a_time_is_cut_off_with_408(server):
     connection = socket.create_connection(server.address)
-    started = time.monotonic()
     meanwhile = []
     try:
-        for byte in b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"s" * 100:
-            try:
-                connection.sendall(bytes([byte]))
-            except (BrokenPipeError, ConnectionResetError):
-                break
-            meanwhile.append(_healthz(server))
-            time.sleep(0.1)
-            if time.monotonic() - started > HEAD_TIMEOUT + 5:
-                break
-        answer = _answer(connection)
+        answer, elapsed = _trickled_head(connection, lambda: meanwhile.append(_healthz(server)))
     finally:
         connection.close()
-    elapsed = time.monotonic() - started
     assert answer.startswith(b"HTTP/1.1 408 "), answer[:200]
     assert HEAD_TIMEOUT - 0.2 < elapsed < HEAD_TIMEOUT + 3
     assert max(meanwhile) < 2  # others were answered all along
@@ -158,20 +165,11 @@ def test_on_a_kept_connection_each_heads_clock_starts_with_its_first_byte(server
         (answer,) = _responses(connection, 1)
         assert answer.startswith(b"HTTP/1.1 200 ")
         time.sleep(1.0)
-        started = time.monotonic()
-        for byte in b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: " + b"s" * 100:
-            try:
-                connection.sendall(bytes([byte]))
-            except (BrokenPipeError, ConnectionResetError):
-                break
-            time.sleep(0.1)
-            if time.monotonic() - started > HEAD_TIMEOUT + 5:
-                break
-        answer = _answer(connection)
+        answer, elapsed = _trickled_head(connection)
     finally:
         connection.close()
     assert answer.startswith(b"HTTP/1.1 408 "), answer[:200]
-    assert HEAD_TIMEOUT - 0.2 < time.monotonic() - started < HEAD_TIMEOUT + 3
+    assert HEAD_TIMEOUT - 0.2 < elapsed < HEAD_TIMEOUT + 3
 
 
 def test_a_connection_that_sends_nothing_is_closed_after_the_head_timeout(server):

@@ -319,11 +319,11 @@ class _Worker:
         self._frames = _Frames()
         # An event loop that read a reply keeps watching the pipe (registering and
         # unregistering it cost each answer an ioctl and epoll_ctl calls): the loop it
-        # is registered with, the coroutine's future it wakes, what it read.
+        # is registered with, the future of the coroutine waiting (None: none waits;
+        # the reader runs only while one is suspended on it), what it read.
         self._loop: asyncio.AbstractEventLoop | None = None
         self._woken: asyncio.Future | None = None
         self._outcome: list = []  # the reply, or the error that ended the worker
-        self._awaited = False  # a coroutine of that loop waits for a reply
 
     @classmethod
     def start(cls, store_path: Path, generation: int) -> _Worker:
@@ -388,23 +388,19 @@ class _Worker:
             self._loop = loop
         outcome = self._outcome
         outcome.clear()
-        self._awaited = True
-        try:
-            while not outcome:
-                wait = self._next_wait(deadline, memory_limit_mib)
-                if wait is None:
-                    return None
-                self._woken = woken = loop.create_future()
-                timer = loop.call_later(wait, _settle, woken)
-                try:
-                    await woken
-                finally:
-                    timer.cancel()
-                    self._woken = None
-                if not outcome and self._over(memory_limit_mib):
-                    return _OVER_MEMORY
-        finally:
-            self._awaited = False
+        while not outcome:
+            wait = self._next_wait(deadline, memory_limit_mib)
+            if wait is None:
+                return None
+            self._woken = woken = loop.create_future()
+            timer = loop.call_later(wait, _settle, woken)
+            try:
+                await woken
+            finally:
+                timer.cancel()
+                self._woken = None
+            if not outcome and self._over(memory_limit_mib):
+                return _OVER_MEMORY
         reply = outcome.pop()
         if isinstance(reply, RoboEarthError):
             raise reply
@@ -414,7 +410,7 @@ class _Worker:
         """The loop's reader: a reply for the coroutine waiting, or, when none waits (a
         thread took this worker, or it ended while idle), the end of the watch: the loop
         never reads what is not its own, nor wakes again and again for it."""
-        if not self._awaited:
+        if self._woken is None:
             self.forget_reader()
             return
         if self._outcome:
@@ -425,8 +421,7 @@ class _Worker:
             reply = error
         if reply is not None:
             self._outcome.append(reply)
-            if self._woken is not None:
-                _settle(self._woken)
+            _settle(self._woken)
 
     def forget_reader(self) -> None:
         """Stop the event loop's watch on the pipe: on the loop's thread at once, from
